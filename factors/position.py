@@ -1,0 +1,66 @@
+"""The GPS terms of the three fusion costs, as functions of c(x) = x1 - x1_gps and e(x).
+
+They act on x1 only (the constrained camera positions, world frame), so they are a few numpy lines
+each, kept apart from the image term so that each cost reads like its equation:
+
+- UBA, Eq. 1:   e_U(x) = e(x) + beta ||c(x)||^2                      -> ``GPSPrior``
+- IBA, Eq. 2:   e_I(x) = gamma / (e_t - e(x)) + ||c(x)||^2          -> ``Barrier``
+- EBA, Eq. 14:  c_alpha(x) = c(x) - alpha c(x*) = 0                  -> ``PositionConstraint``
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+
+def gps_factor(key: int, position: np.ndarray, beta: float) -> gtsam.GPSFactor:
+    """UBA's GPS term as a GTSAM factor: ``2 * error = beta ||t - position||^2`` (sigma = beta^-1/2)."""
+    return gtsam.GPSFactor(key, np.asarray(position, float), gtsam.noiseModel.Isotropic.Sigma(3, beta**-0.5))
+
+
+@dataclass(frozen=True)
+class GPSPrior:
+    """beta ||c||^2 of Eq. 1, with its gradient and Gauss-Newton hessian over x1."""
+
+    beta: float
+
+    def value(self, c: np.ndarray) -> float:
+        return self.beta * float(c @ c)
+
+    def gradient(self, c: np.ndarray) -> np.ndarray:
+        return 2.0 * self.beta * c
+
+    def hessian_diagonal(self, c: np.ndarray) -> np.ndarray:
+        return np.full_like(c, 2.0 * self.beta)  # 2 beta P^T P, P = (I 0)
+
+
+@dataclass(frozen=True)
+class Barrier:
+    """gamma / (e_t - e) of Eq. 2 and the scalars of its derivatives (Eq. 5, 6, 15)."""
+
+    gamma: float
+    e_t: float
+
+    def value(self, e: float) -> float:
+        return self.gamma / (self.e_t - e) if e < self.e_t else np.inf
+
+    def gradient_scale(self, e: float) -> float:
+        """gamma / (e_t - e)^2: d(barrier)/dx = gradient_scale * g (Eq. 5)."""
+        return self.gamma / (self.e_t - e) ** 2
+
+    def rank_one_scale(self, e: float) -> float:
+        """sqrt(2 gamma / (e_t - e)^3): g~ = rank_one_scale * g, H_I = ... + g~ g~^T (Eq. 6, 15)."""
+        return float(np.sqrt(2.0 * self.gamma / (self.e_t - e) ** 3))
+
+
+@dataclass(frozen=True)
+class PositionConstraint:
+    """c_alpha(x) = c(x) - alpha c(x*) of Eq. 14; EBA drives alpha from 1 to 0."""
+
+    c_start: np.ndarray  # c(x*)
+
+    def __call__(self, c: np.ndarray, alpha: float) -> np.ndarray:
+        return c - alpha * self.c_start

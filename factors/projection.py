@@ -1,0 +1,227 @@
+"""Pinhole reprojection factors as arrays: GTSAM's ``GenericProjectionFactorCal3_S2``, vectorised.
+
+One LM iteration over 24k Python-side factors would cost seconds (design.md Sec. 5), and GTSAM's own
+``linearize`` + ``sparseJacobian_`` + scatter costs ~50 ms per window. Vectorised numpy still makes
+~50 passes over the observations (~30 ms at k = 40); the loops below, compiled by numba, make one
+(~2 ms), and accumulate the normal equations in the same pass. ``tests/test_projection.py`` checks that residuals and
+Jacobians equal GTSAM's to 1e-9, so this is a faster path to the same numbers, not a second model.
+
+Conventions (GTSAM's): a pose is camera-to-world ``(R, t)``, camera z forward, x right, y down; the
+residual is ``project(point) - measured`` divided by the pixel sigma. Points behind the camera get
+GTSAM's cheirality value ``(2 fx, 2 fx) / sigma`` and zero Jacobians.
+
+Jacobians are taken in the *world-translation chart* of a pose, ``(R, t) + (w, u) = (R Exp(w), t + u)``,
+so that a camera position is exactly linear in the unknowns (design.md Sec. 4; paper Eq. 8, C1 = I).
+GTSAM's Expmap chart moves the translation by ``R v`` instead: the two differ by ``u = R v``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numba
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Pinhole intrinsics of GTSAM's ``Cal3_S2`` (pixels)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    skew: float = 0.0
+
+    @classmethod
+    def from_gtsam(cls, cal: gtsam.Cal3_S2) -> "Calibration":
+        return cls(fx=cal.fx(), fy=cal.fy(), cx=cal.px(), cy=cal.py(), skew=cal.skew())
+
+    def to_gtsam(self) -> gtsam.Cal3_S2:
+        return gtsam.Cal3_S2(self.fx, self.fy, self.skew, self.cx, self.cy)
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, self.skew, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class ProjectionFactors:
+    """A batch of reprojection factors sharing one calibration.
+
+    ``pose_keys[i]`` observes ``point_keys[i]`` at pixel ``measured[i]`` with isotropic noise ``sigma[i]``.
+    """
+
+    pose_keys: np.ndarray  # (m,) uint64 gtsam keys
+    point_keys: np.ndarray  # (m,) uint64 gtsam keys
+    measured: np.ndarray  # (m, 2) pixels
+    sigma: np.ndarray  # (m,) pixels
+    calibration: Calibration
+
+    def __post_init__(self) -> None:
+        m = len(self.pose_keys)
+        if self.point_keys.shape != (m,) or self.measured.shape != (m, 2) or self.sigma.shape != (m,):
+            raise ValueError("ProjectionFactors arrays must have shapes (m,), (m,), (m, 2), (m,)")
+        if not np.all(np.isfinite(self.measured)) or not np.all(self.sigma > 0):
+            raise ValueError("ProjectionFactors need finite measurements and positive sigmas")
+
+    def __len__(self) -> int:
+        return len(self.pose_keys)
+
+    def take(self, index: np.ndarray) -> "ProjectionFactors":
+        """The factors selected (or reordered) by ``index``."""
+        return ProjectionFactors(self.pose_keys[index], self.point_keys[index], self.measured[index],
+                                 self.sigma[index], self.calibration)
+
+    # --- evaluation (compiled kernels below) ------------------------------------------------------
+    def _args(self) -> tuple:
+        k = self.calibration
+        return self.measured, self.sigma, k.fx, k.fy, k.skew, k.cx, k.cy
+
+    def residuals(self, R: np.ndarray, t: np.ndarray, points: np.ndarray, cam: np.ndarray,
+                  pt: np.ndarray) -> np.ndarray:
+        """Whitened residuals (m, 2); observation i sees ``points[pt[i]]`` from pose ``(R, t)[cam[i]]``."""
+        return _residuals(R, t, points, cam, pt, *self._args())
+
+    def linearize(self, R: np.ndarray, t: np.ndarray, points: np.ndarray, cam: np.ndarray,
+                  pt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Whitened residuals E (m, 2), pose Jacobians (m, 2, 6) in the world-translation chart
+        [d/dw (rotation, body frame), d/du (translation, world frame)] and point Jacobians (m, 2, 3)."""
+        return _jacobians(R, t, points, cam, pt, *self._args())
+
+    def normal_equations(self, R, t, points, cam, pt, cam_slot, pt_slot, w_block, n_cams, n_points, n_blocks):
+        """e(x) and the blocks of H = 2 J^T J, g = 2 J^T E in one pass over the observations.
+
+        ``cam_slot`` / ``pt_slot`` give the unknown index of each camera / point (-1: fixed) and
+        ``w_block[i]`` the block of W that observation i adds to. Returns (e, U (n_cams, 6, 6),
+        g_cams (n_cams, 6), V (n_points, 3, 3), g_points (n_points, 3), W blocks (n_blocks, 6, 3))."""
+        return _normal_equations(R, t, points, cam, pt, *self._args(), cam_slot, pt_slot, w_block,
+                                 n_cams, n_points, n_blocks)
+
+    # --- conversion to and from GTSAM ------------------------------------------------------------
+    def to_graph(self) -> gtsam.NonlinearFactorGraph:
+        """The same factors as a GTSAM graph (for GTSAM users and cross-checks)."""
+        graph = gtsam.NonlinearFactorGraph()
+        cal = self.calibration.to_gtsam()
+        models: dict[float, gtsam.noiseModel.Base] = {}
+        for pk, lk, uv, s in zip(self.pose_keys, self.point_keys, self.measured, self.sigma):
+            model = models.setdefault(float(s), gtsam.noiseModel.Isotropic.Sigma(2, float(s)))
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, model, int(pk), int(lk), cal))
+        return graph
+
+    @classmethod
+    def from_graph(cls, graph: gtsam.NonlinearFactorGraph) -> "ProjectionFactors | None":
+        """The batch form of ``graph`` if every factor is a ``GenericProjectionFactorCal3_S2`` with an
+        isotropic Gaussian model and all share one calibration; otherwise None (use the generic path).
+        A body_P_sensor offset is invisible from Python: the caller compares e(x) with GTSAM's."""
+        n = graph.size()
+        pose_keys = np.empty(n, np.uint64)
+        point_keys = np.empty(n, np.uint64)
+        measured = np.empty((n, 2))
+        sigma = np.empty(n)
+        calibration = None
+        for i in range(n):
+            f = graph.at(i)
+            if not isinstance(f, gtsam.GenericProjectionFactorCal3_S2):
+                return None
+            model = f.noiseModel()
+            if not isinstance(model, (gtsam.noiseModel.Isotropic, gtsam.noiseModel.Unit)):
+                return None
+            cal = Calibration.from_gtsam(f.calibration())
+            if calibration is None:
+                calibration = cal
+            elif cal != calibration:
+                return None
+            pose_keys[i], point_keys[i] = f.keys()
+            measured[i] = f.measured()
+            sigma[i] = model.sigmas()[0]
+        if calibration is None:
+            return None
+        return cls(pose_keys, point_keys, measured, sigma, calibration)
+
+
+# --------------------------------------------------------------------------------------------------
+# Compiled kernels. One observation: q = R^T (P - t), (u, v) = K q / q_z, residual (u, v) - measured.
+# In the world-translation chart, q(R Exp(w), t + u) = Exp(-w) R^T (P - t - u), so
+#   dq/dw = [q]x,  dq/du = -R^T,  dq/dP = R^T.
+
+@numba.njit(cache=True, inline="always")
+def _project(R, t, P, uv, sigma, fx, fy, skew, cx, cy, r, J):
+    """Residual r (2,) and, if J is not None-sized, J (2, 9) = [d/dw, d/du, d/dP]; returns in-front."""
+    d0, d1, d2 = P[0] - t[0], P[1] - t[1], P[2] - t[2]
+    qx = R[0, 0] * d0 + R[1, 0] * d1 + R[2, 0] * d2
+    qy = R[0, 1] * d0 + R[1, 1] * d1 + R[2, 1] * d2
+    qz = R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2
+    w = 1.0 / sigma
+    if qz <= 0.0:  # GTSAM's cheirality: residual 2 fx, zero Jacobians
+        r[0] = r[1] = 2.0 * fx * w
+        J[:, :] = 0.0
+        return False
+    iz = 1.0 / qz
+    x, y = qx * iz, qy * iz
+    r[0] = (fx * x + skew * y + cx - uv[0]) * w
+    r[1] = (fy * y + cy - uv[1]) * w
+    # rows of d(u, v)/dq, whitened
+    a0, a1, a2 = fx * iz * w, skew * iz * w, -(fx * x + skew * y) * iz * w
+    b1, b2 = fy * iz * w, -fy * y * iz * w
+    J[0, 0], J[0, 1], J[0, 2] = a1 * qz - a2 * qy, a2 * qx - a0 * qz, a0 * qy - a1 * qx  # a [q]x
+    J[1, 0], J[1, 1], J[1, 2] = b1 * qz - b2 * qy, b2 * qx, -b1 * qx
+    for j in range(3):  # d/dP = D R^T, d/du = -D R^T
+        J[0, 6 + j] = R[j, 0] * a0 + R[j, 1] * a1 + R[j, 2] * a2
+        J[1, 6 + j] = R[j, 1] * b1 + R[j, 2] * b2
+        J[0, 3 + j] = -J[0, 6 + j]
+        J[1, 3 + j] = -J[1, 6 + j]
+    return True
+
+
+@numba.njit(cache=True)
+def _residuals(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy):
+    m = len(cam)
+    E = np.empty((m, 2))
+    J = np.empty((2, 9))
+    for i in range(m):
+        _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, E[i], J)
+    return E
+
+
+@numba.njit(cache=True)
+def _jacobians(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy):
+    m = len(cam)
+    E = np.empty((m, 2))
+    J = np.empty((m, 2, 9))
+    for i in range(m):
+        _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, E[i], J[i])
+    return E, J[:, :, :6].copy(), J[:, :, 6:].copy()
+
+
+@numba.njit(cache=True)
+def _normal_equations(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy,
+                      cam_slot, pt_slot, w_block, n_cams, n_points, n_blocks):
+    U = np.zeros((n_cams, 6, 6))
+    gc = np.zeros((n_cams, 6))
+    V = np.zeros((n_points, 3, 3))
+    gp = np.zeros((n_points, 3))
+    W = np.zeros((n_blocks, 6, 3))
+    r = np.empty(2)
+    J = np.empty((2, 9))
+    e = 0.0
+    for i in range(len(cam)):
+        _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, r, J)
+        e += r[0] * r[0] + r[1] * r[1]
+        c, p = cam_slot[cam[i]], pt_slot[pt[i]]
+        if c >= 0:
+            for a in range(6):
+                gc[c, a] += 2.0 * (J[0, a] * r[0] + J[1, a] * r[1])
+                for b in range(6):
+                    U[c, a, b] += 2.0 * (J[0, a] * J[0, b] + J[1, a] * J[1, b])
+        if p >= 0:
+            for a in range(3):
+                gp[p, a] += 2.0 * (J[0, 6 + a] * r[0] + J[1, 6 + a] * r[1])
+                for b in range(3):
+                    V[p, a, b] += 2.0 * (J[0, 6 + a] * J[0, 6 + b] + J[1, 6 + a] * J[1, 6 + b])
+        if c >= 0 and p >= 0:
+            k = w_block[i]
+            for a in range(6):
+                for b in range(3):
+                    W[k, a, b] += 2.0 * (J[0, a] * J[0, 6 + b] + J[1, a] * J[1, 6 + b])
+    return e, U, gc, V, gp, W

@@ -1,0 +1,13 @@
+"""Exceptions of the fusion library: one base class, so callers can catch all of them."""
+
+
+class FusionError(Exception):
+    """Base class of every error raised by ``fusion``."""
+
+
+class InvalidProblemError(FusionError, ValueError):
+    """The graph, values or GPS positions given to FusionProblem cannot define a fusion problem."""
+
+
+class SingularSystemError(FusionError, ArithmeticError):
+    """A damped normal-equation system is not positive definite (degenerate geometry)."""

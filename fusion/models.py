@@ -1,0 +1,277 @@
+"""The image term e(x) of a fusion problem: evaluation, linearisation and update of x.
+
+Two implementations of one small interface, chosen by ``FusionProblem``:
+
+- ``GraphModel``: any ``gtsam.NonlinearFactorGraph``; linearised by GTSAM (``linearize`` +
+  ``sparseJacobian_``). The generic path: a GTSAM user's own factor types work.
+- ``ProjectionModel``: the project's reprojection factors as arrays (``factors.ProjectionFactors``),
+  residuals and Jacobians vectorised in numpy; about 10x faster, equal to GTSAM's to 1e-9 (tested).
+
+Both use the same chart for poses, world-frame translation: ``(R, t) + (w, u) = (R Exp(w), t + u)``,
+so x1 (camera positions) is exactly linear in the unknowns (paper Eq. 8 with C1 = I, design.md Sec. 4).
+Fixed keys are not unknowns: they keep their values and have no columns.
+Reduced unknowns (poses and any non-point variable) come first, in sorted key order, 6 per pose
+(rotation, then translation); eliminated 3D points follow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial.transform import Rotation
+
+from factors.projection import ProjectionFactors
+
+from .errors import InvalidProblemError
+from .normal import NormalEquations, Step
+
+
+class ResidualModel(Protocol):
+    """What the fusion algorithms need of e(x) = ||E(x)||^2."""
+
+    position_index: dict[int, np.ndarray]  # free pose key -> its 3 translation unknowns (reduced)
+
+    def error(self, state: Any) -> float: ...
+    def linearize(self, state: Any) -> NormalEquations: ...
+    def retract(self, state: Any, step: Step) -> Any: ...
+    def position(self, state: Any, key: int) -> np.ndarray: ...
+    def to_values(self, state: Any) -> gtsam.Values: ...
+
+
+def _lookup(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Index into ``keys`` of each of ``wanted``; InvalidProblemError if one is missing."""
+    order = np.argsort(keys)
+    pos = np.minimum(np.searchsorted(keys[order], wanted), max(len(keys) - 1, 0))
+    if len(keys) == 0 or not np.array_equal(keys[order][pos], wanted):
+        raise InvalidProblemError("a factor refers to a key that has no value")
+    return order[pos]
+
+
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ProjectionState:
+    """Poses and points as arrays (the fast path's x)."""
+
+    R: np.ndarray  # (nc, 3, 3) camera-to-world rotations
+    t: np.ndarray  # (nc, 3) camera positions (world)
+    points: np.ndarray  # (np, 3)
+
+
+class ProjectionModel:
+    """e(x) of a ``ProjectionFactors`` batch over cameras ``camera_keys`` and points ``point_keys``."""
+
+    def __init__(
+        self,
+        factors: ProjectionFactors,
+        camera_keys: np.ndarray,
+        point_keys: np.ndarray,
+        fixed: frozenset[int] = frozenset(),
+    ) -> None:
+        self.factors = factors
+        self.camera_keys = np.asarray(camera_keys, np.uint64)
+        self.point_keys = np.asarray(point_keys, np.uint64)
+        self.obs_camera = _lookup(self.camera_keys, factors.pose_keys)
+        self.obs_point = _lookup(self.point_keys, factors.point_keys)
+
+        # reduced unknowns: free cameras in sorted key order, 6 each; eliminated: free points
+        fixed_arr = np.fromiter((int(k) for k in fixed), np.uint64, len(fixed))
+        cam_order = np.argsort(self.camera_keys)
+        pt_order = np.argsort(self.point_keys)
+        self.free_cams = cam_order[~np.isin(self.camera_keys[cam_order], fixed_arr)]
+        self.free_pts = pt_order[~np.isin(self.point_keys[pt_order], fixed_arr)]
+        nc, npt = len(self.free_cams), len(self.free_pts)
+        self.cam_slot = np.full(len(self.camera_keys), -1)
+        self.cam_slot[self.free_cams] = np.arange(nc)
+        self.pt_slot = np.full(len(self.point_keys), -1)
+        self.pt_slot[self.free_pts] = np.arange(npt)
+        self.position_index = {int(self.camera_keys[c]): 6 * s + np.arange(3, 6) for s, c in enumerate(self.free_cams)}
+        self._camera_row = {int(k): i for i, k in enumerate(self.camera_keys)}
+
+        # blocks of W: one per (free camera, free point) pair, sorted by camera then point (BSR)
+        c, p = self.cam_slot[self.obs_camera], self.pt_slot[self.obs_point]
+        coupled = (c >= 0) & (p >= 0)
+        pairs, block = np.unique(c[coupled].astype(np.int64) * npt + p[coupled], return_inverse=True)
+        self._w_block = np.full(len(factors), -1)
+        self._w_block[coupled] = block
+        self._W_indices = pairs % max(npt, 1)
+        self._W_indptr = np.searchsorted(pairs // max(npt, 1), np.arange(nc + 1))
+        self._U_index = np.nonzero(np.kron(np.eye(nc, dtype=bool), np.ones((6, 6), bool)))
+
+    # --- state ----------------------------------------------------------------------------------
+    def state_from_values(self, values: gtsam.Values) -> ProjectionState:
+        try:
+            poses = [values.atPose3(int(k)) for k in self.camera_keys]
+            pts = np.array([values.atPoint3(int(k)) for k in self.point_keys]).reshape(-1, 3)
+        except RuntimeError as exc:
+            raise InvalidProblemError(f"values do not hold the graph's poses and points: {exc}") from exc
+        R = np.array([p.rotation().matrix() for p in poses]).reshape(-1, 3, 3)
+        t = np.array([p.translation() for p in poses]).reshape(-1, 3)
+        return ProjectionState(R, t, pts)
+
+    def to_values(self, state: ProjectionState) -> gtsam.Values:
+        values = gtsam.Values()
+        for k, R, t in zip(self.camera_keys, state.R, state.t):
+            values.insert(int(k), gtsam.Pose3(gtsam.Rot3(R), t))
+        for k, p in zip(self.point_keys, state.points):
+            values.insert(int(k), gtsam.Point3(*p))
+        return values
+
+    def position(self, state: ProjectionState, key: int) -> np.ndarray:
+        return state.t[self._camera_row[key]]
+
+    # --- e(x) and its linearisation --------------------------------------------------------------
+    def residuals(self, state: ProjectionState) -> np.ndarray:
+        """Whitened residuals (m, 2), one row per factor."""
+        return self.factors.residuals(state.R, state.t, state.points, self.obs_camera, self.obs_point)
+
+    def error(self, state: ProjectionState) -> float:
+        E = self.residuals(state).ravel()
+        return float(E @ E)
+
+    def linearize(self, state: ProjectionState) -> NormalEquations:
+        nc, npt = len(self.free_cams), len(self.free_pts)
+        _, U_blocks, g_c, V, g_p, W_blocks = self.factors.normal_equations(
+            state.R, state.t, state.points, self.obs_camera, self.obs_point, self.cam_slot, self.pt_slot,
+            self._w_block, nc, npt, len(self._W_indices))
+        U = np.zeros((6 * nc, 6 * nc))
+        U[self._U_index] = U_blocks.ravel()  # a pose block only meets itself: U is block-diagonal
+        W = sp.bsr_matrix((W_blocks, self._W_indices, self._W_indptr), shape=(6 * nc, 3 * npt))
+        return NormalEquations(U=U, W=W, V=V, g=Step(g_c.ravel(), g_p))
+
+    def retract(self, state: ProjectionState, step: Step) -> ProjectionState:
+        d = step.reduced.reshape(-1, 6)
+        R = state.R.copy()
+        t = state.t.copy()
+        points = state.points.copy()
+        R[self.free_cams] = state.R[self.free_cams] @ Rotation.from_rotvec(d[:, :3]).as_matrix()
+        t[self.free_cams] += d[:, 3:]
+        points[self.free_pts] += step.points
+        return ProjectionState(R, t, points)
+
+
+# --------------------------------------------------------------------------------------------------
+class GraphModel:
+    """e(x) = 2 * graph.error(x) for any GTSAM graph, linearised by GTSAM."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, fixed: frozenset[int]):
+        self.graph = graph
+        keys = sorted(int(k) for k in graph.keyVector())
+        missing = [k for k in keys if not values.exists(k)]
+        if missing:
+            raise InvalidProblemError(f"values have no entry for graph key {gtsam.DefaultKeyFormatter(missing[0])}")
+        zero = values.zeroVectors()
+        dims = {k: len(zero.at(k)) for k in keys}
+        self._is_pose = {k: _is_pose3(values, k) for k in keys}
+        free = [k for k in keys if k not in fixed]
+
+        # eliminate dim-3 non-pose variables that share no factor with each other (greedy)
+        neighbours: dict[int, set[int]] = {k: set() for k in keys}
+        for i in range(graph.size()):
+            factor = graph.at(i)
+            if factor is None:
+                continue
+            fkeys = [int(k) for k in factor.keys()]
+            for k in fkeys:
+                neighbours[k].update(fkeys)
+        eliminated: list[int] = []
+        chosen: set[int] = set()
+        for k in free:
+            if dims[k] == 3 and not self._is_pose[k] and not (neighbours[k] - {k}) & chosen:
+                eliminated.append(k)
+                chosen.add(k)
+        reduced = [k for k in free if k not in chosen]
+        self.reduced_keys, self.point_keys = reduced, eliminated
+        self.nr = sum(dims[k] for k in reduced)
+
+        # columns: GTSAM's sparseJacobian_ uses sorted key order; ours is reduced keys then points
+        gtsam_offset = dict(zip(keys, np.cumsum([0] + [dims[k] for k in keys[:-1]])))
+        self._gtsam_columns = sum(dims.values())
+        self._our_offset: dict[int, int] = {}
+        offset = 0
+        for k in reduced + eliminated:
+            self._our_offset[k] = offset
+            offset += dims[k]
+        self._dims = dims
+        self._gtsam_offset = gtsam_offset
+        self.position_index = {
+            k: self._our_offset[k] + np.arange(3, 6) for k in reduced if self._is_pose[k]
+        }
+
+    def error(self, values: gtsam.Values) -> float:
+        return 2.0 * self.graph.error(values)
+
+    def position(self, values: gtsam.Values, key: int) -> np.ndarray:
+        return values.atPose3(key).translation()
+
+    def to_values(self, values: gtsam.Values) -> gtsam.Values:
+        return values
+
+    def _chart(self, values: gtsam.Values) -> sp.csr_matrix:
+        """T with xi_gtsam = T xi_ours: identity, except v = R^T u for the translation of a pose."""
+        rows, cols, vals = [], [], []
+        for k, ours in self._our_offset.items():
+            base, d = self._gtsam_offset[k], self._dims[k]
+            block = np.eye(d)
+            if self._is_pose[k]:
+                block[3:, 3:] = values.atPose3(k).rotation().matrix().T
+            r, c = np.nonzero(block)
+            rows.append(base + r)
+            cols.append(ours + c)
+            vals.append(block[r, c])
+        n = sum(self._dims[k] for k in self._our_offset)
+        return sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(self._gtsam_columns, n)
+        )
+
+    def linearize(self, values: gtsam.Values) -> NormalEquations:
+        triplets = self.graph.linearize(values).sparseJacobian_()
+        i, j, s = triplets[0].astype(int) - 1, triplets[1].astype(int) - 1, triplets[2]
+        m = int(i.max()) + 1 if len(i) else 0
+        is_b = j == self._gtsam_columns
+        A = sp.csr_matrix((s[~is_b], (i[~is_b], j[~is_b])), shape=(m, self._gtsam_columns))
+        E = -np.bincount(i[is_b], s[is_b], minlength=m)  # GTSAM linearises as A dx - b, b = -E
+        J = (A @ self._chart(values)).tocsc()
+        H = (2.0 * (J.T @ J)).tocsr()
+        g = 2.0 * (J.T @ E)
+        nr = self.nr
+        npt = len(self.point_keys)
+        Hpp = H[nr:, nr:]
+        V = np.zeros((npt, 3, 3))
+        base = 3 * np.arange(npt)
+        for a in range(3):
+            for b in range(3):
+                V[:, a, b] = Hpp.diagonal(b - a)[base + min(a, b)] if npt else 0.0
+        return NormalEquations(
+            U=H[:nr, :nr].toarray(), W=H[:nr, nr:].tocsr(), V=V, g=Step(g[:nr], g[nr:].reshape(-1, 3))
+        )
+
+    def retract(self, values: gtsam.Values, step: Step) -> gtsam.Values:
+        delta = gtsam.VectorValues()
+        poses = {}
+        for k in self.reduced_keys:
+            o, d = self._our_offset[k], self._dims[k]
+            x = step.reduced[o : o + d]
+            if self._is_pose[k]:
+                pose = values.atPose3(k)
+                poses[k] = gtsam.Pose3(pose.rotation().compose(gtsam.Rot3.Expmap(x[:3])), pose.translation() + x[3:])
+                delta.insert(k, np.zeros(d))
+            else:
+                delta.insert(k, x)
+        for n, k in enumerate(self.point_keys):
+            delta.insert(k, step.points[n])
+        new = values.retract(delta)
+        for k, pose in poses.items():
+            new.update(k, pose)
+        return new
+
+
+def _is_pose3(values: gtsam.Values, key: int) -> bool:
+    try:
+        values.atPose3(key)
+    except RuntimeError:
+        return False
+    return True

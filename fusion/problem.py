@@ -1,0 +1,169 @@
+"""A fusion problem is data (image factors, x*, GPS positions, gauge); a strategy is generic.
+
+Notation of the paper (Sec. 2.1): x* minimises e, the sum of squared reprojection errors (px^2);
+x1 stacks the world positions of the GPS-constrained cameras, c(x) = x1 - x1_gps.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Mapping
+
+import gtsam
+import numpy as np
+
+from factors.projection import ProjectionFactors
+
+from .errors import InvalidProblemError
+from .models import GraphModel, ProjectionModel, ProjectionState, ResidualModel
+
+log = logging.getLogger(__name__)
+
+# The fast path is used only if it reproduces GTSAM's e(x*) to this relative tolerance
+# (it cannot see a body_P_sensor offset, which GTSAM's Python API does not expose).
+_FAST_PATH_RTOL = 1e-9
+
+
+class FusionProblem:
+    """Image factors ``graph`` (e(x) = 2 * graph.error(x)), their minimiser ``values`` (x*),
+    ``gps = {pose key: world position}`` (x1_gps) and the ``fixed`` keys (gauge, not unknowns)."""
+
+    def __init__(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        gps: Mapping[int, np.ndarray],
+        fixed: frozenset[int] | set[int] = frozenset(),
+    ) -> None:
+        if graph.size() == 0:
+            raise InvalidProblemError("the graph is empty: e(x) needs at least one image factor")
+        fixed = frozenset(int(k) for k in fixed)
+        model: ResidualModel = GraphModel(graph, values, fixed)
+        state: Any = values
+        factors = ProjectionFactors.from_graph(graph)
+        if factors is not None:
+            fast = ProjectionModel(factors, np.unique(factors.pose_keys), np.unique(factors.point_keys), fixed)
+            fast_state = fast.state_from_values(values)
+            e_fast, e_gtsam = fast.error(fast_state), model.error(values)
+            if abs(e_fast - e_gtsam) <= _FAST_PATH_RTOL * max(e_gtsam, 1.0):
+                model, state = fast, fast_state
+            else:
+                log.warning("projection factors differ from GTSAM's (e %.9g vs %.9g, a body_P_sensor?): "
+                            "using the generic GTSAM path", e_fast, e_gtsam)
+        self._setup(model, state, gps, fixed)
+        self.__dict__["graph"] = graph
+        self.__dict__["values"] = values
+
+    @classmethod
+    def from_factors(
+        cls,
+        factors: ProjectionFactors,
+        camera_keys: np.ndarray,
+        state: ProjectionState,
+        point_keys: np.ndarray,
+        gps: Mapping[int, np.ndarray],
+        fixed: frozenset[int] = frozenset(),
+    ) -> "FusionProblem":
+        """The same problem from arrays (no GTSAM objects built; ``graph`` and ``values`` on demand).
+
+        ``state.R[i], state.t[i]`` is the pose of ``camera_keys[i]``, ``state.points[j]`` the point
+        ``point_keys[j]``. This is how the sequence pipeline builds one problem per keyframe."""
+        if len(factors) == 0:
+            raise InvalidProblemError("no image factors: e(x) needs at least one")
+        problem = cls.__new__(cls)
+        fixed = frozenset(int(k) for k in fixed)
+        problem._setup(ProjectionModel(factors, camera_keys, point_keys, fixed), state, gps, fixed)
+        problem._factors = factors
+        return problem
+
+    def _setup(self, model: ResidualModel, state: Any, gps: Mapping[int, np.ndarray], fixed: frozenset[int]):
+        if not gps:
+            raise InvalidProblemError("no GPS position given")
+        self.model, self.state, self.fixed = model, state, fixed
+        self.gps = {int(k): np.asarray(v, float).reshape(3) for k, v in gps.items()}
+        for k, xyz in self.gps.items():
+            name = gtsam.DefaultKeyFormatter(k)
+            if k in fixed:
+                raise InvalidProblemError(f"GPS key {name} is fixed: its position cannot move")
+            if k not in model.position_index:
+                raise InvalidProblemError(f"GPS key {name} is not a pose of the graph")
+            if not np.all(np.isfinite(xyz)):
+                raise InvalidProblemError(f"GPS position of {name} is not finite: {xyz}")
+            if not np.all(np.isfinite(model.position(state, k))):
+                raise InvalidProblemError(f"position of {name} in x* is not finite")
+        self.x1_index = np.concatenate([model.position_index[k] for k in self.gps])
+        self.x1_gps = np.concatenate(list(self.gps.values()))
+        self.e_start = model.error(state)
+        if not np.isfinite(self.e_start):
+            raise InvalidProblemError("e(x*) is not finite (NaN values?)")
+        if self.e_start <= 0.0:
+            raise InvalidProblemError("e(x*) = 0: e_t and the weights of Eq. 22 are relative to e(x*)")
+
+    @cached_property
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        return self._factors.to_graph()
+
+    @cached_property
+    def values(self) -> gtsam.Values:
+        return self.model.to_values(self.state)
+
+    # --- the paper's e and c ----------------------------------------------------------------------
+    def _state_of(self, values: gtsam.Values | None) -> Any:
+        if values is None:
+            return self.state
+        if isinstance(self.model, ProjectionModel) and isinstance(values, gtsam.Values):
+            return self.model.state_from_values(values)
+        return values
+
+    def e(self, values: gtsam.Values | None = None) -> float:
+        """e(x) in px^2: the plain sum of squared reprojection errors (= 2 * graph.error)."""
+        return self.model.error(self._state_of(values))
+
+    def c(self, values: gtsam.Values | None = None) -> np.ndarray:
+        """c(x) = x1 - x1_gps, stacked over the GPS keys (3 per key)."""
+        return self.c_of(self._state_of(values))
+
+    def c_of(self, state: Any) -> np.ndarray:
+        return np.concatenate([self.model.position(state, k) for k in self.gps]) - self.x1_gps
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One pass of a strategy's loop: what was tried and whether it was kept."""
+
+    kind: str  # "step" (UBA / IBA), "E" or "U" (EBA)
+    accepted: bool
+    e: float  # e(x) after the pass (the current x, whether or not the trial was kept)
+    cost: float  # the strategy's own cost (e_U, e_I, or e for EBA)
+    lambda_: float  # damping used
+    alpha: float | None = None  # EBA
+    c_alpha_norm: float | None = None  # EBA: ||c_alpha(x)|| after the pass
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """What a strategy returns. ``values`` is x* itself unless ``accepted``."""
+
+    strategy: str
+    state: Any = field(repr=False)
+    e_start: float  # e(x*)
+    e_final: float  # e(x) of the returned values
+    e_t: float  # the threshold e_t
+    gps_distance_start: float  # ||c(x*)|| (m)
+    gps_distance_final: float  # ||c(x)||
+    iterations: int
+    accepted: bool
+    alpha: float | None = None  # EBA's final alpha (Eq. 14), None for UBA / IBA
+    weight: float | None = None  # UBA's beta or IBA's gamma (Eq. 22 times the scale)
+    reason: str = ""
+    trace: tuple[IterationRecord, ...] = field(default=(), repr=False)
+    _model: Any = field(default=None, repr=False, compare=False)
+
+    @cached_property
+    def values(self) -> gtsam.Values:
+        return self._model.to_values(self.state)
+
+    def position(self, key: int) -> np.ndarray:
+        return np.array(self._model.position(self.state, key))
