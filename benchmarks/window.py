@@ -88,7 +88,7 @@ def make_window(
 ) -> Window:
     """A straight-street window of k free keyframes after ``n_fixed`` fixed ones.
 
-    GPS positions are the true positions of the ``gps_keys`` newest cameras plus a horizontal error
+    GPS positions are the true positions of the ``gps_keys`` newest cameras plus one horizontal error
     of ``gps_offset`` metres in a random direction."""
     n = k + n_fixed
     centers = np.column_stack([np.zeros(n), spacing * np.arange(n), np.full(n, 1.5)])
@@ -142,9 +142,9 @@ def make_window(
     model = ProjectionModel(factors, camera_keys, track_keys, fixed)
     x_star, _, _ = bundle_adjust(model, start, max_iterations=50, min_decrease=1e-13)
 
-    gps = {}
-    for c in range(n - gps_keys, n):
-        heading = rng.uniform(0, 2 * np.pi)
-        gps[int(camera_keys[c])] = centers[c] + gps_offset * np.array([np.cos(heading), np.sin(heading), 0.0])
+    # low-cost GPS errors are time-correlated: one horizontal offset for the few GPS keys
+    heading = rng.uniform(0, 2 * np.pi)
+    offset = gps_offset * np.array([np.cos(heading), np.sin(heading), 0.0])
+    gps = {int(camera_keys[c]): centers[c] + offset for c in range(n - gps_keys, n)}
     problem = FusionProblem.from_factors(factors, camera_keys, x_star, track_keys, gps, fixed)
     return Window(problem, truth, camera_keys, track_keys)

@@ -60,6 +60,10 @@ class Step:
         return Step(self.reduced @ coefficients, self.points @ coefficients)
 
     @classmethod
+    def zeros_like(cls, other: "Step") -> "Step":
+        return cls(np.zeros_like(other.reduced), np.zeros_like(other.points))
+
+    @classmethod
     def stack(cls, steps: list["Step"]) -> "Step":
         """Several steps as the columns of one multi-column Step."""
         return cls(np.stack([s.reduced for s in steps], 1), np.stack([s.points for s in steps], 2))

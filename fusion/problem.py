@@ -18,6 +18,7 @@ from factors.projection import ProjectionFactors
 
 from .errors import InvalidProblemError
 from .models import GraphModel, ProjectionModel, ProjectionState, ResidualModel
+from .normal import Step
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +128,24 @@ class FusionProblem:
 
     def c_of(self, state: Any) -> np.ndarray:
         return np.concatenate([self.model.position(state, k) for k in self.gps]) - self.x1_gps
+
+    # --- Sec. 4.3: why a large k makes fusion easier ------------------------------------------------
+    def minimising_step(self, delta1: np.ndarray) -> Step:
+        """Delta = (Delta_1, -H2^-1 H21 Delta_1): the best x2 correction for a move Delta_1 of x1 (Eq. 21)."""
+        lin = self.model.linearize(self.state)
+        delta1 = np.asarray(delta1, float).reshape(len(self.x1_index))
+        rhs = -sum((lin.column(int(i)) * d for i, d in zip(self.x1_index, delta1)), Step.zeros_like(lin.g))
+        zero = Step.zeros_like(lin.g)
+        step = lin.solve(zero, rhs, frozen=self.x1_index)
+        step.reduced[self.x1_index] = delta1
+        return step
+
+    def predicted_increase(self, delta1: np.ndarray) -> float:
+        """Eq. 20-21: e rises by 0.5 Delta_1^T (H1 - H12 H2^-1 H21) Delta_1 = 0.5 sigma^2 Delta_1^T C1^-1 Delta_1
+        when x1 moves by Delta_1 and x2 follows (H = 2 J^T J at x*, a small Delta_1)."""
+        step = self.minimising_step(delta1)
+        lin = self.model.linearize(self.state)
+        return 0.5 * step.dot(lin.times(step))
 
 
 @dataclass(frozen=True)
