@@ -11,7 +11,9 @@
                          obs_keyframe (m,) int32, obs_track (m,) int64, obs_uv (m, 2) float64 pixels
                        observations sorted by (keyframe, track); a track is one 3D point's views.
     truth.npz          evaluation only: track_point (n_tracks, 3) (NaN: a moving object),
-                       obs_outlier (m,) bool (a wrong match). Absent for real measurements.
+                       obs_outlier (m,) bool (a wrong match), keyframe_position (n, 3) and
+                       keyframe_quaternion (n, 4, x y z w) exact body poses at the keyframes.
+                       Absent for real measurements (evaluate against groundtruth.tum).
 
 ``.npz`` files are written with fixed zip timestamps, so the same seed gives the same bytes.
 """
@@ -26,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy.spatial.transform import Rotation
 
 from factors.projection import Calibration
 from fusion.geodesy import LocalFrame
@@ -81,6 +84,19 @@ class Measurements:
 
 
 @dataclass(frozen=True)
+class Truth:
+    """Simulated ground truth beyond groundtruth.tum (evaluation and tests only)."""
+
+    track_point: np.ndarray
+    obs_outlier: np.ndarray
+    keyframe_position: np.ndarray
+    keyframe_quaternion: np.ndarray
+
+    def keyframe_trajectory(self, keyframe_time: np.ndarray) -> Trajectory:
+        return Trajectory(keyframe_time, self.keyframe_position, Rotation.from_quat(self.keyframe_quaternion))
+
+
+@dataclass(frozen=True)
 class Scenario:
     camera: Camera
     frame_rate: float
@@ -93,8 +109,13 @@ class Scenario:
     gps_lat: np.ndarray
     gps_lon: np.ndarray
     gps_alt: np.ndarray
-    truth_points: np.ndarray | None = None
-    truth_outlier: np.ndarray | None = None
+    truth: Truth | None = None
+
+    def keyframe_groundtruth(self) -> Trajectory:
+        """Ground-truth poses at the keyframe times: exact when simulated, else interpolated."""
+        if self.truth is not None:
+            return self.truth.keyframe_trajectory(self.measurements.keyframe_time)
+        return self.groundtruth.at(self.measurements.keyframe_time)
 
     def gps_local(self) -> np.ndarray:
         """GPS fixes in the local ENU frame (pyproj)."""
@@ -133,9 +154,10 @@ def write_scenario(directory: Path, scenario: Scenario) -> None:
     gps.to_csv(directory / "gps.csv", index=False, float_format="%.10f")
     save_npz(directory / "measurements.npz", keyframe_time=m.keyframe_time, keyframe_frame=m.keyframe_frame,
              obs_keyframe=m.obs_keyframe, obs_track=m.obs_track, obs_uv=m.obs_uv)
-    if scenario.truth_points is not None:
-        save_npz(directory / "truth.npz", track_point=scenario.truth_points,
-                 obs_outlier=np.asarray(scenario.truth_outlier, bool))
+    if scenario.truth is not None:
+        t = scenario.truth
+        save_npz(directory / "truth.npz", track_point=t.track_point, obs_outlier=np.asarray(t.obs_outlier, bool),
+                 keyframe_position=t.keyframe_position, keyframe_quaternion=t.keyframe_quaternion)
 
 
 # --- reading ---------------------------------------------------------------------------------------
@@ -187,16 +209,16 @@ def read_scenario(directory: Path) -> Scenario:
         raise InputError(f"{meta_path}: missing or invalid field {exc}") from None
     measurements = Measurements(**_load_npz(directory / "measurements.npz",
                                             ("keyframe_time", "keyframe_frame", "obs_keyframe", "obs_track", "obs_uv")))
-    truth_points = truth_outlier = None
+    truth = None
     if (directory / "truth.npz").exists():
-        truth = _load_npz(directory / "truth.npz", ("track_point", "obs_outlier"))
-        truth_points, truth_outlier = truth["track_point"], truth["obs_outlier"]
+        truth = Truth(**_load_npz(directory / "truth.npz", ("track_point", "obs_outlier", "keyframe_position",
+                                                             "keyframe_quaternion")))
     gps = read_gps_csv(directory / "gps.csv")
     return Scenario(
         camera=camera, frame_rate=frame_rate, origin=origin, config=meta.get("config", {}), seed=meta.get("seed"),
         measurements=measurements, groundtruth=read_tum(directory / "groundtruth.tum"),
         gps_t=gps["t"].to_numpy(), gps_lat=gps["lat"].to_numpy(), gps_lon=gps["lon"].to_numpy(),
-        gps_alt=gps["alt"].to_numpy(), truth_points=truth_points, truth_outlier=truth_outlier,
+        gps_alt=gps["alt"].to_numpy(), truth=truth,
     )
 
 

@@ -26,7 +26,7 @@ from fusion.geodesy import LocalFrame
 
 from .errors import InputError
 from .gps_model import GPSModel, simulate_gps
-from .scenario import Camera, Measurements, Scenario
+from .scenario import Camera, Measurements, Scenario, Truth
 from .trajectory import R_BODY_CAMERA, Trajectory
 
 log = logging.getLogger(__name__)
@@ -581,9 +581,7 @@ def simulate(config: SimulationConfig, trajectory: Trajectory | None = None, gps
     truth_points[static] = scene.points[track_point[static]]
 
     if gps_fixes is None:
-        def true_position(t):
-            return trajectory.at(np.clip(t, trajectory.t[0], trajectory.t[-1])).positions
-        fixes = simulate_gps(config.gps, trajectory.t[-1], true_position, rng_gps)
+        fixes = simulate_gps(config.gps, trajectory.t[-1], trajectory.position_at, rng_gps)
         gps_t, gps_xyz = fixes.t, fixes.xyz
     else:
         gps_t, gps_xyz = gps_fixes
@@ -597,9 +595,10 @@ def simulate(config: SimulationConfig, trajectory: Trajectory | None = None, gps
         keyframe_time=trajectory.t[np.array(frames)], keyframe_frame=np.array(frames, np.int64),
         obs_keyframe=obs_kf, obs_track=obs_track, obs_uv=obs_uv,
     )
+    keyframe_poses = trajectory.at(measurements.keyframe_time)
     return Scenario(
         camera=Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), frame_rate=cam.frame_rate,
         origin=frame, config=config.to_dict(), seed=config.seed, measurements=measurements,
         groundtruth=ground_truth, gps_t=gps_t, gps_lat=lat, gps_lon=lon, gps_alt=alt,
-        truth_points=truth_points, truth_outlier=outlier,
+        truth=Truth(truth_points, outlier, keyframe_poses.positions, keyframe_poses.rotations.as_quat()),
     )

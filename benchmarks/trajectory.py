@@ -48,6 +48,11 @@ class Trajectory:
     def length(self) -> float:
         return float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum())
 
+    def position_at(self, t: np.ndarray) -> np.ndarray:
+        """(n, 3) positions at any times (linear; clamped to the span)."""
+        t = np.asarray(t, float)
+        return np.column_stack([np.interp(t, self.t, self.positions[:, i]) for i in range(3)])
+
     def at(self, t: np.ndarray) -> "Trajectory":
         """Poses at times ``t`` (inside the span): positions linear, rotations by slerp."""
         t = np.asarray(t, float)
@@ -121,7 +126,7 @@ def from_positions(t: np.ndarray, positions: np.ndarray, smoothing: float = 2.0)
         raise InputError("trajectory never moves: no heading can be defined")
     first = heading[~np.isnan(heading)][0]
     heading = np.where(np.isnan(heading), first, heading)
-    return Trajectory(np.asarray(t, float), positions, Rotation.from_euler("z", heading))
+    return Trajectory(np.asarray(t, float), positions, Rotation.from_euler("z", heading[:, None]))
 
 
 # --- helpers -------------------------------------------------------------------------------------

@@ -1,0 +1,156 @@
+"""``gpsfusion``: the command line. Bad input gives one line on stderr and a non-zero exit."""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # small dense systems: single-threaded BLAS is faster
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from fusion import FusionError  # noqa: E402
+
+from .errors import InputError  # noqa: E402
+
+log = logging.getLogger("gpsfusion")
+
+
+def load_toml(path: Path) -> dict:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such config file")
+    try:
+        return tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+
+
+# --- simulate --------------------------------------------------------------------------------------
+def cmd_simulate(args) -> None:
+    from fusion.geodesy import LocalFrame
+
+    from . import datasets
+    from .scenario import write_scenario
+    from .simulate import SimulationConfig, simulate
+    from .summary import scenario_summary
+    from .trajectory import from_positions, read_kitti_poses, read_tum
+
+    t0 = time.perf_counter()
+    data = load_toml(args.config) if args.config else {}
+    if args.seed is not None:
+        data["seed"] = args.seed
+    config = SimulationConfig.from_dict(data)
+    if args.dataset:
+        if args.trajectory:
+            raise InputError("--dataset and --trajectory cannot be combined")
+        scenario = {
+            "kitti00": lambda: datasets.kitti00_scenario(low_cost_gps=False),
+            "kitti00-lowcost": lambda: datasets.kitti00_scenario(low_cost_gps=True, seed=config.seed),
+            "comma2k19": lambda: datasets.comma2k19_scenario(config),
+        }[args.dataset]()
+    else:
+        trajectory = None
+        if args.trajectory:
+            fmt = args.trajectory_format
+            if fmt == "tum":
+                trajectory = read_tum(args.trajectory)
+            elif fmt == "kitti":
+                trajectory = read_kitti_poses(args.trajectory)
+            else:
+                from .scenario import read_gps_csv
+
+                track = read_gps_csv(args.trajectory).dropna()
+                if len(track) < 2:
+                    raise InputError(f"{args.trajectory}: fewer than 2 valid rows")
+                origin = LocalFrame(float(track["lat"].iloc[0]), float(track["lon"].iloc[0]), float(track["alt"].iloc[0]))
+                config = SimulationConfig.from_dict({**data, "origin": [origin.lat, origin.lon, origin.alt]})
+                xyz = origin.to_local(track["lat"].to_numpy(), track["lon"].to_numpy(), track["alt"].to_numpy())
+                t = track["t"].to_numpy()
+                if np.any(np.diff(t) <= 0):
+                    raise InputError(f"{args.trajectory}: times are not strictly increasing")
+                trajectory = from_positions(t, xyz)
+        with _progress("frames") as progress:
+            scenario = simulate(config, trajectory=trajectory, progress=progress)
+    out = Path(args.out)
+    write_scenario(out, scenario)
+    summary = scenario_summary(scenario)
+    from .plots import top_view
+
+    gt = scenario.groundtruth.positions
+    top_view(out / "topview.png", {"gt": gt, "gps": scenario.gps_local()}, title="ground truth and GPS")
+    wall = time.perf_counter() - t0
+    print(f"scenario written to {out}/ (scenario.json, groundtruth.tum, gps.csv, measurements.npz"
+          f"{', truth.npz' if scenario.truth is not None else ''}, topview.png) in {wall:.1f} s")
+    for line in summary:
+        print("  " + line)
+
+
+class _progress:
+    """A tqdm bar on a terminal, nothing otherwise; call it with the current count."""
+
+    def __init__(self, unit: str, total: int | None = None):
+        self.unit, self.total, self.bar = unit, total, None
+
+    def __enter__(self):
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, unit=f" {self.unit}", leave=False)
+        return self
+
+    def __call__(self, n: int) -> None:
+        if self.bar is not None:
+            self.bar.update(n - self.bar.n)
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.close()
+
+
+# --- entry point -----------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gpsfusion", description="GPS + SfM fusion by constrained BA (Lhuillier 2011)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="write a scenario directory (simulated, or from real data)")
+    sim.add_argument("--config", type=Path, help="TOML overriding the default 'paper' scenario")
+    sim.add_argument("--trajectory", type=Path, help="drive along this trajectory instead of the route")
+    sim.add_argument("--trajectory-format", choices=["tum", "kitti", "latlon"], default="tum")
+    sim.add_argument("--dataset", choices=["kitti00", "kitti00-lowcost", "comma2k19"],
+                     help="real data: KITTI-00 features with their GPS (or low-cost GPS), or the comma2k19 minute")
+    sim.add_argument("--seed", type=int)
+    sim.add_argument("--out", type=Path, required=True)
+    sim.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        args.func(args)
+    except (InputError, FusionError) as exc:
+        print(f"gpsfusion: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("gpsfusion: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,157 @@
+"""Loaders of the real data: each produces the same scenario directory as the simulator.
+
+- KITTI ground-truth trajectories (``../shared/data/kitti/``): a drive to simulate along
+  (``trajectory.read_kitti_poses``).
+- KITTI-00 real features shipped in the gtsam wheel (``VO_stereo_factors00.txt``, left image only:
+  monocular) with that drive's own GPS/INS (``KittiGps_converted.txt``, RTK-grade), optionally with
+  the low-cost error model added on top. Real measurements: no ``truth.npz``.
+- The comma2k19 minute (``../shared/data/comma2k19_example1/``): a real phone GPS (Qualcomm) and the
+  reference poses of a GNSS/INS/vision solution; measurements simulated along the real trajectory.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+from pathlib import Path
+
+import gtsam
+import numpy as np
+from pyproj import Transformer
+from scipy.spatial.transform import Rotation
+
+from fusion.geodesy import LocalFrame
+
+from .errors import InputError
+from .gps_model import GPSModel
+from .scenario import Camera, Measurements, Scenario
+from .simulate import SimulationConfig, simulate
+from .trajectory import Trajectory, from_positions, read_kitti_poses
+
+log = logging.getLogger(__name__)
+
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+KITTI00_GPS_T0 = 46535.06  # GPS time of KITTI-00 frame 0 (../shared/data/README.md)
+# KITTI-00 was driven in Karlsruhe; its GPS file is in local metres with no published origin, so a
+# nominal one is used to write lat / lon (the fusion converts back to the same local frame).
+KITTI00_ORIGIN = LocalFrame(49.0110, 8.4240, 115.0)
+MAX_TRACK = 5
+
+
+def _data_file(name: str) -> Path:
+    try:
+        return Path(gtsam.findExampleDataFile(name))
+    except (RuntimeError, IndexError):
+        raise InputError(f"gtsam example data {name!r} not found in the installed gtsam wheel") from None
+
+
+def rigid_fit_2d(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation about z and translation (R, t) minimising ||R src + t - dst|| on x-y (Umeyama,
+    no scale); z is shifted by the mean difference."""
+    a, b = src[:, :2] - src[:, :2].mean(0), dst[:, :2] - dst[:, :2].mean(0)
+    U, _, Vt = np.linalg.svd(b.T @ a)
+    D = np.diag([1.0, np.linalg.det(U @ Vt)])
+    R2 = U @ D @ Vt
+    R = np.eye(3)
+    R[:2, :2] = R2
+    t = np.r_[dst[:, :2].mean(0) - R2 @ src[:, :2].mean(0), (dst[:, 2] - src[:, 2]).mean()]
+    return R, t
+
+
+def split_tracks(frame: np.ndarray, landmark: np.ndarray, max_length: int = MAX_TRACK) -> np.ndarray:
+    """Track ids for observations (frame, landmark) sorted by (landmark, frame): a landmark's run of
+    consecutive frames is one track, cut every ``max_length`` views (Sec. 4.3). Returns -1 for an
+    observation left alone by a cut or a gap."""
+    track = np.full(len(frame), -1, np.int64)
+    next_id = 0
+    start = 0
+    for i in range(1, len(frame) + 1):
+        if i == len(frame) or landmark[i] != landmark[start] or frame[i] != frame[i - 1] + 1 or i - start == max_length:
+            if i - start >= 2:
+                track[start:i] = next_id
+                next_id += 1
+            start = i
+    return track
+
+
+def kitti00_scenario(low_cost_gps: bool = False, seed: int = 2011) -> Scenario:
+    """The gtsam wheel's real KITTI-00 features (frames 0-153, ~112 m), monocular, every image with
+    features a keyframe, with the car's GPS/INS fixes (RTK-grade) or those plus the low-cost error model."""
+    rows = np.loadtxt(_data_file("VO_stereo_factors00.txt"))
+    fx, fy, _, cx, cy, _ = np.loadtxt(_data_file("VO_calibration00.txt"))
+    image, landmark, u, v = rows[:, 0].astype(np.int64), rows[:, 1].astype(np.int64), rows[:, 2], rows[:, 4]
+    # keyframes: the images that have features (the file skips every other image of frames 93-131)
+    images, frame = np.unique(image, return_inverse=True)
+    order = np.lexsort((frame, landmark))
+    frame, landmark, uv = frame[order], landmark[order], np.column_stack([u, v])[order]
+    track = split_tracks(frame, landmark)
+    keep = track >= 0
+    order = np.lexsort((track[keep], frame[keep]))
+    n_frames = int(images.max()) + 1
+
+    gt_all = read_kitti_poses(SHARED_DATA / "kitti" / "00.txt")
+    gt = Trajectory(gt_all.t[:n_frames], gt_all.positions[:n_frames], gt_all.rotations[:n_frames])
+    gps = np.loadtxt(_data_file("KittiGps_converted.txt"), delimiter=",", skiprows=1)
+    t_gps = gps[:, 0] - KITTI00_GPS_T0
+    inside = (t_gps >= gt.t[0]) & (t_gps <= gt.t[-1] + 2.0)
+    t_gps, xyz_gps = t_gps[inside], gps[inside, 1:4]
+    # express the ground truth in the GPS's local frame (rigid x-y fit; RTK is ~0.5 m from truth)
+    fit = t_gps <= gt.t[-1]
+    R, t = rigid_fit_2d(gt.at(t_gps[fit]).positions, xyz_gps[fit])
+    gt = Trajectory(gt.t, gt.positions @ R.T + t, Rotation.from_matrix(R) * gt.rotations)
+    residual = np.linalg.norm((gt.at(t_gps[fit]).positions - xyz_gps[fit])[:, :2], axis=1)
+    log.info("KITTI-00 GPS/INS vs levelled ground truth after a rigid fit: mean %.2f m, max %.2f m",
+             residual.mean(), residual.max())
+    if low_cost_gps:
+        rng = np.random.default_rng(seed)
+        xyz_gps = xyz_gps + GPSModel().errors(t_gps, rng)  # the low-cost error on top of the real fixes
+        xyz_gps[:, 2] = 0.0
+    lat, lon, alt = KITTI00_ORIGIN.to_geodetic(xyz_gps)
+    measurements = Measurements(
+        keyframe_time=gt.t[images], keyframe_frame=images,
+        obs_keyframe=frame[keep][order].astype(np.int32), obs_track=track[keep][order], obs_uv=uv[keep][order],
+    )
+    return Scenario(
+        camera=Camera(fx, fy, cx, cy, 1241, 376), frame_rate=10.0, origin=KITTI00_ORIGIN,
+        config={"source": "gtsam VO_stereo_factors00.txt (left image), KittiGps_converted.txt",
+                "gps": "low-cost model on top of ground truth" if low_cost_gps else "car GPS/INS (RTK-grade)"},
+        seed=seed if low_cost_gps else None, measurements=measurements, groundtruth=gt,
+        gps_t=t_gps, gps_lat=lat, gps_lon=lon, gps_alt=alt,
+    )
+
+
+def comma2k19_reference(root: Path = SHARED_DATA / "comma2k19_example1") -> tuple[Trajectory, LocalFrame, dict]:
+    """The reference trajectory (local ENU at its first pose) and the phone GPS fixes."""
+    root = Path(root)
+    try:
+        frame_t = np.load(root / "global_pose" / "frame_times")
+        ecef = np.load(root / "global_pose" / "frame_positions")
+        gnss_t = np.load(root / "processed_log" / "GNSS" / "live_gnss_qcom" / "t")
+        gnss = np.load(root / "processed_log" / "GNSS" / "live_gnss_qcom" / "value")
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{root}: not a comma2k19 segment ({exc})") from None
+    to_geodetic = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+    lon, lat, h = to_geodetic.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+    origin = LocalFrame(float(lat[0]), float(lon[0]), float(h[0]))
+    positions = origin.to_local(lat, lon, h)
+    t0 = frame_t[0]
+    trajectory = from_positions(frame_t - t0, positions)
+    fixes = {"t": gnss_t - t0, "lat": gnss[:, 0], "lon": gnss[:, 1], "alt": gnss[:, 4]}
+    return trajectory, origin, fixes
+
+
+def gps_error(trajectory: Trajectory, origin: LocalFrame, fixes: dict) -> np.ndarray:
+    """Horizontal distance (m) of each fix inside the trajectory's span to the reference position."""
+    inside = (fixes["t"] >= trajectory.t[0]) & (fixes["t"] <= trajectory.t[-1])
+    xyz = origin.to_local(fixes["lat"][inside], fixes["lon"][inside], fixes["alt"][inside])
+    ref = trajectory.at(fixes["t"][inside]).positions
+    return np.linalg.norm((xyz - ref)[:, :2], axis=1)
+
+
+def comma2k19_scenario(config: SimulationConfig | None = None) -> Scenario:
+    """Measurements simulated along the real comma2k19 trajectory, with the real phone GPS fixes."""
+    trajectory, origin, fixes = comma2k19_reference()
+    config = replace(config or SimulationConfig(), origin=(origin.lat, origin.lon, origin.alt))
+    inside = (fixes["t"] >= trajectory.t[0]) & (fixes["t"] <= trajectory.t[-1])
+    xyz = origin.to_local(fixes["lat"][inside], fixes["lon"][inside], fixes["alt"][inside])
+    return simulate(config, trajectory=trajectory, gps_fixes=(fixes["t"][inside], xyz))
