@@ -56,7 +56,7 @@ class CameraConfig:
     height: int = 352
     frame_rate: float = 25.0
     height_above_ground: float = 1.5  # m; the local frame's origin is the first camera position
-    vibration_deg: float = 0.3  # std of the smooth pitch / roll of the car body
+    vibration_deg: float = 0.3  # std of the smooth pitch / roll of the car body at full speed
 
 
 @dataclass(frozen=True)
@@ -70,16 +70,17 @@ class MotionConfig:
 @dataclass(frozen=True)
 class SceneConfig:
     facade_density: float = 3.0  # points per m^2 of facade
-    setback: tuple[float, float] = (5.5, 22.0)  # m from the road centre
-    low_height: tuple[float, float] = (4.0, 10.0)
+    setback: tuple[float, float] = (5.5, 16.0)  # m from the road centre
+    low_height: tuple[float, float] = (6.0, 12.0)
     high_height: tuple[float, float] = (14.0, 32.0)
     high_fraction: float = 0.4
     building_length: tuple[float, float] = (12.0, 60.0)
-    gap_length: tuple[float, float] = (0.0, 14.0)
+    gap_length: tuple[float, float] = (0.0, 10.0)
     tree_spacing: float = 18.0  # m between trees in gaps and along circles
     tree_points: int = 300
     ground_density: float = 0.2  # points per m^2 on the road (markings)
     clearance: float = 4.0  # m: no scene point closer to the path
+    junction_extension: float = 35.0  # m: outer facades continued past a sharp turn
     vehicles: int = 25  # moving vehicles (gross outliers for the SfM)
     vehicle_points: int = 14
 
@@ -93,9 +94,10 @@ class KeyframeConfig:
     min_depth: float = 1.0
     max_depth: float = 80.0
     detection_rate: float = 0.92  # a point is detected in a given image with this probability
-    min_motion: float = 4.0  # px: median image motion below which a frame is no keyframe (stopped)
+    min_parallax: float = 0.75  # degrees: median triangulation angle a keyframe needs (none when stopped)
+    min_matches: int = 200  # ... unless the matches fall below this (tracking about to be lost)
     grid: tuple[int, int] = (8, 5)  # detector buckets (columns, rows)
-    per_cell: int = 62  # corners kept per bucket
+    per_cell: int = 50  # corners kept per bucket
     max_track: int = 5  # Sec. 4.3
 
 
@@ -251,7 +253,10 @@ def route_trajectory(config: SimulationConfig, rng: np.random.Generator) -> Traj
     s = np.interp(t, t_path, np.arange(len(path)) * step)
     xy = np.column_stack([np.interp(s, np.arange(len(path)) * step, path[:, i]) for i in range(2)])
     yaw = np.interp(s, np.arange(len(path)) * step, np.unwrap(heading))
+    # road-induced pitch / roll: proportional to the speed (none while stopped)
+    speed = np.gradient(s, t)
     vib = _smooth_noise(rng, len(t), config.camera.frame_rate, np.radians(config.camera.vibration_deg))
+    vib *= (speed / config.motion.max_speed)[:, None]
     rotations = Rotation.from_euler("zyx", np.column_stack([yaw, vib[:, 0], vib[:, 1]]))
     return Trajectory(t, np.column_stack([xy, np.zeros(len(t))]), rotations)
 
@@ -331,6 +336,25 @@ def make_scene(trajectory: Trajectory, cfg: SceneConfig, ground_z: float, rng: n
                     normals.append(np.zeros_like(pts_t))
                     arcs.append(arc_t)
             s += gap
+    # junctions: at a sharp turn the buildings across the junction face the arriving car. The outer
+    # facades of the streets before and after the turn are extended past the corner (a T-junction's
+    # far side), instead of the rounded offset of the path alone
+    heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
+    lag = 30  # samples: 15 m before and after
+    for i in _turn_centres(heading, lag, np.radians(60.0)):
+        i_in, i_out = max(i - lag, 0), min(i + lag, len(grid) - 1)
+        turn_left = heading[i_out] > heading[i_in]
+        for k_, direction in ((i_out, -tangent[i_out]), (i_in, tangent[i_in])):
+            outer = -left[k_] if turn_left else left[k_]
+            setback = rng.uniform(*cfg.setback)
+            height = rng.uniform(*cfg.high_height if rng.random() < cfg.high_fraction else cfg.low_height)
+            length = cfg.junction_extension
+            count = rng.poisson(cfg.facade_density * length * height)
+            u = rng.uniform(0.0, length, count)
+            base = xy[k_] + setback * outer + u[:, None] * direction
+            pts.append(np.column_stack([base, ground_z + rng.uniform(0.0, height, count)]))
+            normals.append(np.tile(np.r_[-outer, 0.0], (count, 1)))
+            arcs.append(np.full(count, grid[i]))
     # ground points (road markings, kerbs)
     count = rng.poisson(cfg.ground_density * grid[-1] * 10.0)
     k = rng.integers(0, len(grid), count)
@@ -347,6 +371,22 @@ def make_scene(trajectory: Trajectory, cfg: SceneConfig, ground_z: float, rng: n
     order = np.argsort(arcs[clear], kind="stable")
     n = int(clear.sum())
     return Scene(points[clear][order], normals[clear][order], arcs[clear][order] - s_start, rng.random(n))
+
+
+def _turn_centres(heading: np.ndarray, lag: int, min_turn: float) -> list[int]:
+    """Indices of the sharp turns: heading change over +-lag samples above min_turn, one per turn."""
+    change = np.abs(heading[2 * lag :] - heading[: -2 * lag]) if len(heading) > 2 * lag else np.zeros(0)
+    centres, i = [], 0
+    while i < len(change):
+        if change[i] > min_turn:
+            j = i
+            while j < len(change) and change[j] > min_turn:
+                j += 1
+            centres.append(lag + (i + j) // 2)
+            i = j
+        else:
+            i += 1
+    return centres
 
 
 def _tree(xy, left, grid, s, offset, ground_z, cfg, rng):
@@ -416,7 +456,9 @@ class Camera3D:
         kc = self.cfg.keyframes
         cam = self.cfg.camera
         s = self.s_frame[frame]
-        lo, hi = np.searchsorted(self.scene.arclength, [s - 20.0, s + kc.max_depth + 20.0])
+        # candidates: points generated within [s - 80, s + max_depth + 20] m of path (80 m back: in a
+        # turn or a traffic circle, what was generated behind is still in view)
+        lo, hi = np.searchsorted(self.scene.arclength, [s - 80.0, s + kc.max_depth + 20.0])
         pts = self.scene.points[lo:hi]
         nrm = self.scene.normals[lo:hi]
         ids = np.arange(lo, hi)
@@ -469,7 +511,8 @@ def matched(a: View, b: View, cfg: KeyframeConfig) -> tuple[np.ndarray, np.ndarr
 def select_keyframes(camera: Camera3D, progress=None) -> tuple[list[int], list[View]]:
     """A new keyframe when the matches with the previous keyframe fall to ``cfg.matches`` (Sec. 5.2):
     the last frame that still has that many becomes the keyframe. A frame whose matches have a median
-    image motion below ``cfg.min_motion`` px is never a keyframe (the car is stopped: no baseline)."""
+    triangulation angle below ``cfg.min_parallax`` is no keyframe (stopped, or turning slowly: no
+    baseline), unless its matches fall below ``cfg.min_matches``."""
     cfg = camera.cfg.keyframes
     n = len(camera.trajectory)
     frames = [0]
@@ -479,7 +522,11 @@ def select_keyframes(camera: Camera3D, progress=None) -> tuple[list[int], list[V
     while f < n:
         v = camera.view(f)
         ia, ib = matched(views[-1], v, cfg)
-        moved = len(ia) == 0 or np.median(np.linalg.norm(views[-1].uv[ia] - v.uv[ib], axis=1)) >= cfg.min_motion
+        # baseline: the median angle between the viewing rays of the matches (rotation-free); a
+        # keyframe needs some, unless tracking is about to be lost
+        cos = np.einsum("ij,ij->i", views[-1].ray[ia], v.ray[ib]) if len(ia) else np.zeros(1)
+        parallax = np.degrees(np.arccos(np.clip(np.median(cos), -1.0, 1.0)))
+        moved = parallax >= cfg.min_parallax or len(ia) < cfg.min_matches
         if len(ia) < cfg.matches and moved:
             if candidate is not None:
                 frames.append(candidate[0])
@@ -501,7 +548,8 @@ def select_keyframes(camera: Camera3D, progress=None) -> tuple[list[int], list[V
 
 def build_tracks(views: list[View], cfg: KeyframeConfig, noise: NoiseConfig, rng: np.random.Generator):
     """Observations (keyframe, track, uv) from matches between consecutive keyframes; a track longer
-    than ``cfg.max_track`` views is split into disjoint tracks (Sec. 4.3); pixel noise and wrong
+    than ``cfg.max_track`` views is split into disjoint tracks (Sec. 4.3), at keyframes staggered by
+    point; pixel noise and wrong
     matches added. Returns the observation arrays, the wrong-match flags and, per track, the scene
     point id it follows."""
     obs_kf, obs_track, obs_view = [], [], []  # obs_view: (keyframe, index in its view)
@@ -519,7 +567,10 @@ def build_tracks(views: list[View], cfg: KeyframeConfig, noise: NoiseConfig, rng
                 obs_kf.append(j - 1)
                 obs_track.append(track)
                 obs_view.append(a)
-            elif length >= cfg.max_track:  # split: the next track starts at keyframe j
+            elif length >= cfg.max_track or (j + pid) % cfg.max_track == 0:
+                # split: the next track starts at keyframe j. The cut keyframes depend on the point
+                # (a phase), so that points seen together are not all cut at once (which would leave
+                # a keyframe with no reconstructed point to estimate its pose from)
                 track, length = len(track_point), 0
                 track_point.append(pid)
             obs_kf.append(j)

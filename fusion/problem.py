@@ -73,10 +73,16 @@ class FusionProblem:
         ``point_keys[j]``. This is how the sequence pipeline builds one problem per keyframe."""
         if len(factors) == 0:
             raise InvalidProblemError("no image factors: e(x) needs at least one")
-        problem = cls.__new__(cls)
         fixed = frozenset(int(k) for k in fixed)
-        problem._setup(ProjectionModel(factors, camera_keys, point_keys, fixed), state, gps, fixed)
-        problem._factors = factors
+        return cls.from_model(ProjectionModel(factors, camera_keys, point_keys, fixed), state, gps, fixed)
+
+    @classmethod
+    def from_model(cls, model: ProjectionModel, state: ProjectionState, gps: Mapping[int, np.ndarray],
+                   fixed: frozenset[int]) -> "FusionProblem":
+        """A problem over an existing ``ProjectionModel`` (built with the same ``fixed`` keys)."""
+        problem = cls.__new__(cls)
+        problem._setup(model, state, gps, frozenset(int(k) for k in fixed))
+        problem._factors = model.factors
         return problem
 
     def _setup(self, model: ResidualModel, state: Any, gps: Mapping[int, np.ndarray], fixed: frozenset[int]):

@@ -1,0 +1,80 @@
+"""Registration of the SfM result in the GPS frame (Sec. 5.1).
+
+"First we select times t0 = 0 and t1 such that the distance between the two GPS positions is
+greater than 10 meters. Then we define the vertical direction in the SfM result assuming that both
+x-axis and motion of the camera are horizontal between t0 and t1. Now three points are defined in
+both coordinate systems (SfM and GPS) and a similarity transformation is estimated from these points."
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .errors import FusionError
+
+
+class RegistrationError(FusionError):
+    """The SfM result cannot be registered (degenerate motion, missing GPS)."""
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x -> scale * R x + t."""
+
+    scale: float
+    R: np.ndarray
+    t: np.ndarray
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(x) @ self.R.T + self.t
+
+    def apply_rotation(self, R: np.ndarray) -> np.ndarray:
+        """Camera-to-world rotations mapped to the new world."""
+        return self.R @ R
+
+    def inverse(self) -> "Similarity":
+        return Similarity(1.0 / self.scale, self.R.T, -self.R.T @ self.t / self.scale)
+
+
+def similarity_from_points(a: np.ndarray, b: np.ndarray) -> Similarity:
+    """The least-squares similarity mapping points a onto b (Umeyama 1991; rotation by scipy's
+    Kabsch solver). At least three non-collinear points."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 3 or np.linalg.matrix_rank(a - a.mean(0), tol=1e-9 * max(np.abs(a).max(), 1.0)) < 2:
+        raise RegistrationError("a similarity needs three non-collinear points")
+    ac, bc = a - a.mean(0), b - b.mean(0)
+    rotation, _ = Rotation.align_vectors(bc, ac)
+    R = rotation.as_matrix()
+    scale = float(np.sum(bc * (ac @ R.T)) / np.sum(ac * ac))
+    if not scale > 0:
+        raise RegistrationError("degenerate point configuration (non-positive scale)")
+    return Similarity(scale, R, b.mean(0) - scale * R @ a.mean(0))
+
+
+def register(sfm_centres: np.ndarray, sfm_rotations: np.ndarray, gps: np.ndarray) -> Similarity:
+    """Similarity from the SfM frame to the GPS frame over keyframes t0 = first .. t1 = last.
+
+    ``sfm_centres`` (n, 3) and ``sfm_rotations`` (n, 3, 3, camera-to-world, camera x right, y down)
+    of the keyframes between t0 and t1; ``gps`` (n, 3) their GPS positions. The SfM vertical is the
+    direction orthogonal to the camera x-axes and to the motion, both assumed horizontal; the three
+    points are the positions at t0 and t1 and a point above t0 (at the t0-t1 distance)."""
+    motion = sfm_centres[-1] - sfm_centres[0]
+    x_axes = sfm_rotations[:, :, 0]
+    x_mean = x_axes.mean(axis=0)
+    up = np.cross(x_mean, motion)  # right x forward = up (camera x right, y down, z forward)
+    norm = np.linalg.norm(up)
+    if norm < 1e-9 * max(np.linalg.norm(motion), 1e-12) or np.linalg.norm(motion) == 0:
+        raise RegistrationError("no motion, or motion along the camera x-axis: vertical undefined")
+    up /= norm
+    if up @ -sfm_rotations[:, :, 1].mean(axis=0) < 0:  # the cameras' -y is roughly up
+        up = -up
+    d_sfm = np.linalg.norm(motion)
+    d_gps = np.linalg.norm(gps[-1] - gps[0])
+    if d_gps <= 0:
+        raise RegistrationError("the GPS did not move between t0 and t1")
+    a = np.array([sfm_centres[0], sfm_centres[-1], sfm_centres[0] + d_sfm * up])
+    b = np.array([gps[0], gps[-1], gps[0] + d_gps * np.array([0.0, 0.0, 1.0])])
+    return similarity_from_points(a, b)

@@ -1,0 +1,415 @@
+"""Incremental monocular SfM with local bundle adjustment (Mouragnon et al. 2009, as in Sec. 5.1).
+
+The start of the sequence is reconstructed by two-view geometry (essential matrix, OpenCV), then for
+every new keyframe: (2) its pose by P3P (OpenCV's AP3P) inside RANSAC against the reconstructed
+points, (3) triangulation of new points with angle, depth and reprojection checks, (4) local BA of
+the n = 3 most recent keyframes with the reprojection errors of their points in the N = 10 most recent
+keyframes (older poses fixed: no gauge freedom), followed by inlier selection by a reprojection
+threshold. Only the measurements are read: keyframe times and 2D observations with track ids.
+
+Poses are camera-to-world ``(R, t)``: camera x right, y down, z forward; ``t`` is the camera centre.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+
+from factors.projection import Calibration, ProjectionFactors
+
+from .models import ProjectionModel, ProjectionState
+from .strategies import bundle_adjust
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SfMConfig:
+    n: int = 3  # keyframes optimised by the local BA (Sec. 5.1)
+    N: int = 10  # keyframes whose observations enter the local BA's e (Sec. 5.1)
+    lba_iterations: int = 5  # LM iterations, all of them (the e of N keyframes hides a slow start)
+    pixel_sigma: float = 1.0
+    inlier_threshold: float = 4.0  # px: observations beyond are outliers (a residual norm)
+    pnp_threshold: float = 3.0  # px, RANSAC
+    pnp_iterations: int = 200
+    pnp_min_points: int = 12
+    min_angle_deg: float = 1.0  # triangulation angle of a new point
+    init_min_parallax: float = 12.0  # px, median displacement between the two initial keyframes
+    init_min_matches: int = 60
+    max_track_span: int = 5  # tracks are at most this many keyframes long (Sec. 4.3)
+
+
+@dataclass
+class KeyframeObservations:
+    tracks: np.ndarray  # (m,) sorted
+    uv: np.ndarray  # (m, 2)
+    point: np.ndarray  # (m,) point index or -1
+    inlier: np.ndarray  # (m,) bool
+
+
+@dataclass
+class StageTimes:
+    pose: float = 0.0
+    triangulation: float = 0.0
+    lba: float = 0.0
+
+
+@dataclass
+class Window:
+    """A BA problem over some keyframes of the map: free ones and fixed observers."""
+
+    free: np.ndarray  # keyframe indices
+    fixed: np.ndarray
+    points: np.ndarray  # point indices
+    factors: ProjectionFactors
+    model: ProjectionModel
+    state: ProjectionState
+    obs_ref: list = field(default_factory=list)  # (keyframe, indices into its observations) per block
+
+    @property
+    def camera_keys(self) -> np.ndarray:
+        return np.array([X(int(k)) for k in np.r_[self.free, self.fixed]], np.uint64)
+
+    @property
+    def point_keys(self) -> np.ndarray:
+        return np.array([L(int(p)) for p in self.points], np.uint64)
+
+
+class SfMFailure(RuntimeError):
+    """A keyframe could not be added (too few points for its pose, or no initialisation)."""
+
+
+class IncrementalSfM:
+    """The map: keyframe poses, 3D points and observations, grown one keyframe at a time."""
+
+    def __init__(self, calibration: Calibration, config: SfMConfig = SfMConfig(), seed: int = 0):
+        self.calibration = calibration
+        self.config = config
+        self.K = calibration.matrix()
+        cv2.setRNGSeed(seed)  # OpenCV's RANSAC draws from its global RNG
+        self.R = np.zeros((0, 3, 3))
+        self.t = np.zeros((0, 3))
+        self.times: list[float] = []
+        self.posed: list[bool] = []
+        self.obs: list[KeyframeObservations] = []
+        self.points = np.zeros((0, 3))
+        self.alive = np.zeros(0, bool)
+        self.track_point: dict[int, int] = {}
+        self.initialised = False
+        self.stage = StageTimes()
+
+    # --- public -------------------------------------------------------------------------------
+    @property
+    def n_keyframes(self) -> int:
+        return len(self.obs)
+
+    def add_keyframe(self, time_s: float, tracks: np.ndarray, uv: np.ndarray) -> list[int]:
+        """Add a keyframe's observations; returns the keyframes posed by this call (several when
+        the initialisation succeeds, none while it waits)."""
+        order = np.argsort(tracks, kind="stable")
+        tracks, uv = np.asarray(tracks, np.int64)[order], np.asarray(uv, float)[order]
+        m = len(tracks)
+        self.obs.append(KeyframeObservations(tracks, uv, np.full(m, -1), np.ones(m, bool)))
+        self.times.append(float(time_s))
+        self.posed.append(False)
+        self.R = np.concatenate([self.R, np.eye(3)[None]])
+        self.t = np.concatenate([self.t, np.zeros((1, 3))])
+        j = self.n_keyframes - 1
+        if not self.initialised:
+            return self._try_initialise()
+        self._process(j)
+        return [j]
+
+    def centres(self) -> np.ndarray:
+        return self.t.copy()
+
+    def window(self, free: np.ndarray, observers: np.ndarray | None = None) -> Window:
+        """The BA over keyframes ``free`` with the points they observe (inliers), these points'
+        observations in ``observers`` too (fixed poses) and in every other keyframe of ``free``."""
+        free = np.asarray(free)
+        observers = free if observers is None else np.asarray(observers)
+        pts = np.unique(np.concatenate([self.obs[k].point[(self.obs[k].point >= 0) & self.obs[k].inlier]
+                                        for k in free]))
+        pts = pts[self.alive[pts]]
+        cam_idx, pt_idx, uv, refs = [], [], [], []
+        used_fixed = []
+        for k in np.union1d(free, observers):
+            o = self.obs[k]
+            sel = np.flatnonzero(o.inlier & (o.point >= 0))
+            sel = sel[np.isin(o.point[sel], pts)]
+            if len(sel) == 0:
+                continue
+            cam_idx.append(np.full(len(sel), k))
+            pt_idx.append(o.point[sel])
+            uv.append(o.uv[sel])
+            refs.append((k, sel))
+            if k not in free:
+                used_fixed.append(k)
+        cam_idx, pt_idx, uv = np.concatenate(cam_idx), np.concatenate(pt_idx), np.concatenate(uv)
+        fixed = np.array(sorted(used_fixed), int)
+        cams = np.r_[free, fixed]
+        cam_keys = np.array([X(int(k)) for k in cams], np.uint64)
+        pt_keys = np.array([L(int(p)) for p in pts], np.uint64)
+        factors = ProjectionFactors(_keys(X, cam_idx), _keys(L, pt_idx), uv,
+                                    np.full(len(uv), self.config.pixel_sigma), self.calibration)
+        model = ProjectionModel(factors, cam_keys, pt_keys, frozenset(int(X(int(k))) for k in fixed))
+        state = ProjectionState(self.R[cams].copy(), self.t[cams].copy(), self.points[pts].copy())
+        return Window(free, fixed, pts, factors, model, state, refs)
+
+    def write_back(self, window: Window, state: ProjectionState) -> None:
+        nf = len(window.free)
+        self.R[window.free] = state.R[:nf]
+        self.t[window.free] = state.t[:nf]
+        self.points[window.points] = state.points
+
+    def select_inliers(self, window: Window) -> int:
+        """Re-classify every observation of the window's points in the window's keyframes (outliers
+        of earlier passes included): inlier iff its reprojection error is below the threshold.
+        Points left with fewer than two inlier views die. Returns the outlier count."""
+        thr = self.config.inlier_threshold
+        in_window = np.zeros(len(self.points), bool)
+        in_window[window.points] = True
+        views = np.zeros(len(self.points), int)
+        outliers = 0
+        for k in np.r_[window.free, window.fixed]:
+            o = self.obs[k]
+            sel = np.flatnonzero(o.point >= 0)
+            sel = sel[in_window[o.point[sel]]]
+            err, z = self._reprojection(np.full(len(sel), k), self.points[o.point[sel]], o.uv[sel])
+            ok = (err < thr) & (z > 0)
+            o.inlier[sel] = ok
+            np.add.at(views, o.point[sel[ok]], 1)
+            outliers += int((~ok).sum())
+        # a window holds every view of its points (tracks span at most max_track_span keyframes)
+        self.alive[window.points[views[window.points] < 2]] = False
+        return outliers
+
+    # --- the steps ------------------------------------------------------------------------------
+    def _process(self, j: int) -> None:
+        cfg = self.config
+        t0 = time.perf_counter()
+        self._estimate_pose(j)
+        t1 = time.perf_counter()
+        self._triangulate(j)
+        t2 = time.perf_counter()
+        free = np.arange(max(1, j - cfg.n + 1), j + 1)  # keyframe 0 stays the world frame
+        observers = np.arange(max(0, j - cfg.N + 1), j + 1)
+        self.local_ba(free, observers, cfg.lba_iterations)
+        t3 = time.perf_counter()
+        self.stage.pose += t1 - t0
+        self.stage.triangulation += t2 - t1
+        self.stage.lba += t3 - t2
+
+    def local_ba(self, free: np.ndarray, observers: np.ndarray, iterations: int) -> float:
+        """Bundle-adjust ``free`` keyframes (others observing fixed), then select inliers. Returns e."""
+        window = self.window(free, observers)
+        state, e, _ = bundle_adjust(window.model, window.state, iterations, min_decrease=0.0)
+        self.write_back(window, state)
+        self.select_inliers(window)
+        return e
+
+    def _estimate_pose(self, j: int) -> None:
+        cfg = self.config
+        o = self.obs[j]
+        o.point[:] = [self.track_point.get(int(tr), -1) for tr in o.tracks]
+        known = np.flatnonzero(o.point >= 0)
+        known = known[self.alive[o.point[known]]]
+        if len(known) < cfg.pnp_min_points:
+            raise SfMFailure(f"keyframe {j}: {len(known)} reconstructed points in view, need {cfg.pnp_min_points}")
+        obj = self.points[o.point[known]]
+        img = o.uv[known]
+        # P3P (AP3P) inside RANSAC; a minimal solution can put the points behind the camera, or
+        # flip the pose: such a pose is refused and RANSAC retried from the constant-velocity
+        # prediction with iterative PnP
+        R_pred, t_pred = self._predict_pose(j)
+        pose = None
+        for flags, guess in ((cv2.SOLVEPNP_AP3P, False), (cv2.SOLVEPNP_ITERATIVE, True)):
+            rvec0, _ = cv2.Rodrigues(R_pred.T)
+            tvec0 = (-R_pred.T @ t_pred).reshape(3, 1)
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                obj, img, self.K, None, rvec0, tvec0, useExtrinsicGuess=guess, iterationsCount=cfg.pnp_iterations,
+                reprojectionError=cfg.pnp_threshold, confidence=0.999, flags=flags)
+            if not ok or inliers is None or len(inliers) < cfg.pnp_min_points:
+                continue
+            inliers = inliers.ravel()
+            ok, rvec, tvec = cv2.solvePnP(obj[inliers], img[inliers], self.K, None, rvec, tvec,
+                                          useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+            R_cw, _ = cv2.Rodrigues(rvec)
+            R, t = R_cw.T, (-R_cw.T @ tvec).ravel()
+            if self._plausible(R, t, R_pred, obj[inliers]):
+                pose = R, t
+                break
+        if pose is None:
+            raise SfMFailure(f"keyframe {j}: no plausible P3P RANSAC pose with {cfg.pnp_min_points} inliers")
+        self.R[j], self.t[j] = pose
+        self.posed[j] = True  # RANSAC's outliers are judged again after the local BA
+
+    @staticmethod
+    def _plausible(R: np.ndarray, t: np.ndarray, R_pred: np.ndarray, points: np.ndarray) -> bool:
+        """Points in front of the camera, and a rotation within 45 degrees of the prediction."""
+        in_front = np.mean((points - t) @ R[:, 2] > 0)
+        cos = (np.trace(R_pred.T @ R) - 1.0) / 2.0
+        return in_front > 0.9 and cos > np.cos(np.radians(45.0))
+
+    def _predict_pose(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        if j >= 2 and self.posed[j - 1] and self.posed[j - 2]:
+            dR = self.R[j - 1] @ self.R[j - 2].T
+            return dR @ self.R[j - 1], self.t[j - 1] + (self.t[j - 1] - self.t[j - 2])
+        return self.R[j - 1], self.t[j - 1]
+
+    def _triangulate(self, j: int) -> int:
+        """New points from tracks seen in keyframe j and earlier, not yet reconstructed."""
+        cfg = self.config
+        o = self.obs[j]
+        new = np.flatnonzero((o.point < 0) & np.array([int(tr) not in self.track_point for tr in o.tracks], bool))
+        if len(new) == 0:
+            return 0
+        tracks = o.tracks[new]
+        # all earlier views of these tracks (consecutive keyframes, at most max_track_span back)
+        views: dict[int, list[tuple[int, int]]] = {int(tr): [] for tr in tracks}
+        for k in range(j - 1, max(-1, j - cfg.max_track_span), -1):
+            ok_ = self.obs[k]
+            if not self.posed[k]:
+                break
+            pos = np.searchsorted(ok_.tracks, tracks)
+            pos = np.minimum(pos, len(ok_.tracks) - 1)
+            hit = ok_.tracks[pos] == tracks if len(ok_.tracks) else np.zeros(len(tracks), bool)
+            for tr, p, h in zip(tracks.tolist(), pos.tolist(), hit.tolist()):
+                if h:
+                    views[tr].append((k, p))
+        first_kf, first_idx, cur_idx, n_views = [], [], [], []
+        for tr, i in zip(tracks.tolist(), new.tolist()):
+            if views[tr]:
+                k, p = views[tr][-1]  # the earliest view: widest baseline
+                first_kf.append(k)
+                first_idx.append(p)
+                cur_idx.append(i)
+                n_views.append(len(views[tr]) + 1)
+        if not first_kf:
+            return 0
+        first_kf = np.array(first_kf)
+        first_idx = np.array(first_idx)
+        cur_idx = np.array(cur_idx)
+        n_views = np.array(n_views)
+        uv_a = np.array([self.obs[k].uv[p] for k, p in zip(first_kf, first_idx)])
+        uv_b = o.uv[cur_idx]
+        X_ = self._triangulate_pairs(first_kf, uv_a, j, uv_b)
+        # checks: positive depth and reprojection in every view so far, and the triangulation angle:
+        # cfg.min_angle_deg from two views, 40 % of it once three or more views agree (a point near
+        # the focus of expansion, badly placed by two views, is caught by the third)
+        ca, cb = self.t[first_kf], self.t[j]
+        ra, rb = X_ - ca, X_ - cb
+        cos = np.einsum("ij,ij->i", ra, rb) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1) + 1e-12)
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        good = (angle >= np.where(n_views >= 3, 0.4, 1.0) * cfg.min_angle_deg) & np.all(np.isfinite(X_), axis=1)
+        err, z = self._reprojection(np.full(len(X_), j), X_, uv_b)
+        good &= (z > 0) & (err < cfg.inlier_threshold)
+        for n, (tr, i) in enumerate(zip(o.tracks[cur_idx].tolist(), cur_idx.tolist())):
+            if not good[n]:
+                continue
+            for k, p in views[int(tr)]:
+                e_k, z_k = self._reprojection(np.array([k]), X_[n : n + 1], self.obs[k].uv[p : p + 1])
+                if not (z_k[0] > 0 and e_k[0] < cfg.inlier_threshold):
+                    good[n] = False
+                    break
+        idx = np.flatnonzero(good)
+        if len(idx) == 0:
+            return 0
+        base = len(self.points)
+        self.points = np.concatenate([self.points, X_[idx]])
+        self.alive = np.concatenate([self.alive, np.ones(len(idx), bool)])
+        for n, i in enumerate(idx):
+            p = base + n
+            tr = int(o.tracks[cur_idx[i]])
+            self.track_point[tr] = p
+            o.point[cur_idx[i]] = p
+            for k, q in views[tr]:
+                self.obs[k].point[q] = p
+        return len(idx)
+
+    def _triangulate_pairs(self, kf_a: np.ndarray, uv_a: np.ndarray, j: int, uv_b: np.ndarray) -> np.ndarray:
+        """Linear (DLT) triangulation of each point from keyframe kf_a[i] and keyframe j."""
+        Kinv = np.linalg.inv(self.K)
+        xa = (np.c_[uv_a, np.ones(len(uv_a))] @ Kinv.T)
+        xb = (np.c_[uv_b, np.ones(len(uv_b))] @ Kinv.T)
+        out = np.empty((len(uv_a), 3))
+        Pb = np.c_[self.R[j].T, -self.R[j].T @ self.t[j]]
+        for k in np.unique(kf_a):
+            sel = kf_a == k
+            Pa = np.c_[self.R[k].T, -self.R[k].T @ self.t[k]]
+            Xh = cv2.triangulatePoints(Pa, Pb, xa[sel, :2].T, xb[sel, :2].T)
+            out[sel] = (Xh[:3] / Xh[3]).T
+        return out
+
+    def _reprojection(self, kf: np.ndarray, X_: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q = np.einsum("nji,nj->ni", self.R[kf], X_ - self.t[kf])
+        z = q[:, 2]
+        proj = (q @ self.K.T)[:, :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None]
+        return np.linalg.norm(proj - uv, axis=1), z
+
+    # --- initialisation -------------------------------------------------------------------------
+    def _try_initialise(self) -> list[int]:
+        """Two-view geometry between the first buffered keyframe and a later one (the first with
+        enough parallax, at most max_track_span - 1 later), then P3P for those in between."""
+        cfg = self.config
+        j = self.n_keyframes - 1
+        a = 0
+        o_a, o_b = self.obs[a], self.obs[j]
+        common, ia, ib = np.intersect1d(o_a.tracks, o_b.tracks, assume_unique=True, return_indices=True)
+        if len(common) < cfg.init_min_matches:
+            if j >= cfg.max_track_span - 1:
+                raise SfMFailure(f"initialisation: only {len(common)} matches between keyframes {a} and {j}")
+            return []
+        parallax = np.median(np.linalg.norm(o_a.uv[ia] - o_b.uv[ib], axis=1))
+        if parallax < cfg.init_min_parallax and j < cfg.max_track_span - 1:
+            return []
+        pa, pb = o_a.uv[ia], o_b.uv[ib]
+        E, mask = cv2.findEssentialMat(pa, pb, self.K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+        if E is None or E.shape != (3, 3):
+            raise SfMFailure("initialisation: no essential matrix")
+        _, R, tvec, mask = cv2.recoverPose(E, pa, pb, self.K, mask=mask)
+        # keyframe a: the world frame; keyframe j: x_j = R x_a + t, unit baseline
+        self.R[a], self.t[a] = np.eye(3), np.zeros(3)
+        self.R[j], self.t[j] = R.T, (-R.T @ tvec).ravel()
+        self.posed[a] = self.posed[j] = True
+        inl = mask.ravel() > 0
+        X_ = self._triangulate_pairs(np.full(inl.sum(), a), pa[inl], j, pb[inl])
+        _, za = self._reprojection(np.full(len(X_), a), X_, pa[inl])
+        _, zb = self._reprojection(np.full(len(X_), j), X_, pb[inl])
+        good = (za > 0) & (zb > 0)
+        base = len(self.points)
+        self.points = np.concatenate([self.points, X_[good]])
+        self.alive = np.concatenate([self.alive, np.ones(good.sum(), bool)])
+        for n, (tr, i_a, i_b) in enumerate(zip(common[inl][good], ia[inl][good], ib[inl][good])):
+            self.track_point[int(tr)] = base + n
+            o_a.point[i_a] = o_b.point[i_b] = base + n
+        # the keyframes in between, by P3P against these points, as any later keyframe
+        for k in range(a + 1, j):
+            self._estimate_pose(k)
+        for k in range(a + 1, j + 1):
+            self._triangulate(k)
+        # propagate point ids to every observation of the reconstructed tracks
+        for k in range(a, j + 1):
+            o = self.obs[k]
+            o.point[:] = [self.track_point.get(int(tr), -1) for tr in o.tracks]
+        # BA of the initial keyframes: a and j fixed (gauge and scale), the others free
+        inner = np.arange(a + 1, j)
+        window_free = inner if len(inner) else np.array([j])
+        window = self.window(window_free, np.arange(a, j + 1))
+        state, _, _ = bundle_adjust(window.model, window.state, 10)
+        self.write_back(window, state)
+        self.select_inliers(window)
+        self.initialised = True
+        log.info("initialised on keyframes %d-%d: %d points, median parallax %.1f px",
+                 a, j, int(self.alive.sum()), parallax)
+        return list(range(a, j + 1))
+
+
+def _keys(symbol, index: np.ndarray) -> np.ndarray:
+    """gtsam keys symbol(i) for an integer array, vectorised (symbol(c, i) = c << 56 | i)."""
+    return (np.uint64(symbol(0)) | np.asarray(index, np.uint64)).astype(np.uint64)
