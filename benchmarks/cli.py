@@ -96,6 +96,38 @@ def cmd_simulate(args) -> None:
         print("  " + line)
 
 
+# --- run -------------------------------------------------------------------------------------------
+def cmd_run(args) -> None:
+    from .runner import RunSpec, run
+    from .scenario import read_scenario
+
+    scenario = read_scenario(args.scenario)
+    spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed)
+    if args.k < 2:
+        raise InputError(f"--k must be at least 2, got {args.k}")
+    with _progress("keyframes", scenario.measurements.n_keyframes) as progress:
+        summary = run(spec, scenario, args.out, progress)
+    print(format_run_summary(summary, args.out))
+
+
+def format_run_summary(summary: dict, out) -> str:
+    g, t = summary["location_error_gps_m"], summary["location_error_gt_m"]
+
+    def stats(d):
+        return "n/a" if d["mean"] is None else f"mean {d['mean']:.2f}, std {d['std']:.2f}, max {d['max']:.2f} m"
+
+    tk = summary["time_per_keyframe_s"]
+    stages = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in summary["stage_median_s"].items())
+    return "\n".join([
+        f"{summary['run']}: {summary['keyframes']} keyframes, {summary['failures']} failures, "
+        f"written to {out}/ (trajectory.tum, trajectory.kitti, keyframes.csv, summary.json)",
+        f"  location error vs GPS: {stats(g)}",
+        f"  location error vs ground truth: {stats(t)}",
+        f"  time per keyframe: median {tk['median']:.3f} s, mean {tk['mean']:.3f} s (median stages, ms: {stages})",
+        f"  statuses: {summary['statuses']}",
+    ])
+
+
 class _progress:
     """A tqdm bar on a terminal, nothing otherwise; call it with the current count."""
 
@@ -133,6 +165,17 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int)
     sim.add_argument("--out", type=Path, required=True)
     sim.set_defaults(func=cmd_simulate)
+
+    from .runner import METHODS
+
+    run = sub.add_parser("run", help="run one method over a scenario")
+    run.add_argument("--scenario", type=Path, required=True)
+    run.add_argument("--method", choices=METHODS, required=True)
+    run.add_argument("--k", type=int, default=40, help="keyframes of the fusion window (Sec. 5.1)")
+    run.add_argument("--weight-scale", type=float, default=1.0, help="beta (UBA) or gamma (IBA) times this")
+    run.add_argument("--seed", type=int, default=0, help="seed of the RANSAC draws")
+    run.add_argument("--out", type=Path, required=True)
+    run.set_defaults(func=cmd_run)
     return parser
 
 

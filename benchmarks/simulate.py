@@ -97,7 +97,7 @@ class KeyframeConfig:
     min_parallax: float = 0.75  # degrees: median triangulation angle a keyframe needs (none when stopped)
     min_matches: int = 200  # ... unless the matches fall below this (tracking about to be lost)
     grid: tuple[int, int] = (8, 5)  # detector buckets (columns, rows)
-    per_cell: int = 50  # corners kept per bucket
+    per_cell: int = 41  # corners kept per bucket
     max_track: int = 5  # Sec. 4.3
 
 

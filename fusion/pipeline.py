@@ -76,7 +76,8 @@ class Estimator(Protocol):
 class PipelineConfig:
     k: int = 40  # keyframes of the fusion window (Sec. 5.1)
     registration_distance: float = 10.0  # m of GPS motion between t0 and t1 (Sec. 5.1)
-    gps_gate: float = 30.0  # m: a GPS position farther than this from x* is an outlier (not fused)
+    gps_gate: float = 15.0  # m: a jump of the GPS - SfM offset beyond this is a GPS outlier (not fused)
+    gate_patience: int = 50  # keyframes: after this many rejections in a row, the GPS is believed
     sfm: SfMConfig = SfMConfig()
 
 
@@ -91,7 +92,8 @@ class FusionPipeline:
         self.sfm = IncrementalSfM(calibration, config.sfm, seed)
         self.gps: list[np.ndarray | None] = []
         self.registration: Similarity | None = None
-        self._failed_until = -1
+        self._offset: np.ndarray | None = None  # last accepted GPS - SfM offset (gating)
+        self._rejected = 0
 
     # --- Estimator ------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:
@@ -173,11 +175,12 @@ class FusionPipeline:
         if gps is None:
             report.status = "no-gps"
             return
-        report.gps_distance = float(np.linalg.norm(x_star.t[len(free) - 1] - gps))
-        if report.gps_distance > cfg.gps_gate:
+        offset = gps - x_star.t[len(free) - 1]  # c(x*), GPS minus the SfM prediction
+        report.gps_distance = float(np.linalg.norm(offset))
+        if self._gate(offset):
             report.status = "gps-outlier"
-            log.info("keyframe %d: GPS %.1f m from the SfM prediction, beyond the %.0f m gate: not fused",
-                     j, report.gps_distance, cfg.gps_gate)
+            log.info("keyframe %d: GPS jumped %.1f m against the SfM motion (gate %.0f m): not fused",
+                     j, float(np.linalg.norm(offset - self._offset)), cfg.gps_gate)
             return
         fixed = frozenset(int(X(int(k))) for k in window.fixed)
         try:
@@ -194,6 +197,18 @@ class FusionPipeline:
         report.status = "fused" if result.accepted else "rejected"
         if result.accepted:
             sfm.write_back(window, result.state)
+
+    def _gate(self, offset: np.ndarray) -> bool:
+        """Gating against the SfM prediction: the GPS-minus-SfM offset changes slowly (the GPS error is
+        correlated, the SfM drifts smoothly); a change beyond ``gps_gate`` metres since the last
+        accepted fix is a GPS outlier (multipath jump). After ``gate_patience`` rejections in a row
+        the new offset is accepted (the SfM, not the GPS, may have jumped)."""
+        if self._offset is None or self._rejected >= self.config.gate_patience or \
+                np.linalg.norm(offset - self._offset) <= self.config.gps_gate:
+            self._offset, self._rejected = offset, 0
+            return False
+        self._rejected += 1
+        return True
 
     def _hold_pose(self, j: int) -> None:
         """A keyframe whose pose failed keeps its predecessor's pose (never NaN); logged by caller."""

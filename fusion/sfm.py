@@ -73,11 +73,11 @@ class Window:
 
     @property
     def camera_keys(self) -> np.ndarray:
-        return np.array([X(int(k)) for k in np.r_[self.free, self.fixed]], np.uint64)
+        return _keys(X, np.r_[self.free, self.fixed])
 
     @property
     def point_keys(self) -> np.ndarray:
-        return np.array([L(int(p)) for p in self.points], np.uint64)
+        return _keys(L, self.points)
 
 
 class SfMFailure(RuntimeError):
@@ -153,8 +153,7 @@ class IncrementalSfM:
         cam_idx, pt_idx, uv = np.concatenate(cam_idx), np.concatenate(pt_idx), np.concatenate(uv)
         fixed = np.array(sorted(used_fixed), int)
         cams = np.r_[free, fixed]
-        cam_keys = np.array([X(int(k)) for k in cams], np.uint64)
-        pt_keys = np.array([L(int(p)) for p in pts], np.uint64)
+        cam_keys, pt_keys = _keys(X, cams), _keys(L, pts)
         factors = ProjectionFactors(_keys(X, cam_idx), _keys(L, pt_idx), uv,
                                     np.full(len(uv), self.config.pixel_sigma), self.calibration)
         model = ProjectionModel(factors, cam_keys, pt_keys, frozenset(int(X(int(k))) for k in fixed))
