@@ -1,0 +1,118 @@
+"""EKF baseline (filterpy): a loosely coupled filter over the SfM's relative motion and the GPS.
+
+The SfM (``fusion.sfm``, the same local BA as every method, no fusion) gives the camera motion between
+consecutive keyframes in its registered frame (Sec. 5.1). A monocular SfM drifts in heading and
+scale, so the state carries them:
+
+    x = (p_e, p_n, p_u, psi, l):  position (ENU, m); heading error psi (rad) and log-scale error l of
+                                  the SfM frame about the vertical.
+    predict:  p <- p + exp(l) Rz(psi) u,   psi <- psi,   l <- l   (u: SfM motion since last keyframe)
+    update:   z = GPS position at the keyframe (interpolated), H = [I3 0 0]
+
+Q per keyframe (random walks scaled by the distance travelled d = |u|):
+    position (0.05 d + 0.02 m)^2, heading (0.003 rad/sqrt(m))^2 d, log-scale (0.003 /sqrt(m))^2 d.
+R: the GPS model's stationary error, 3.35 m per axis. A GPS fix whose innovation has a Mahalanobis
+distance beyond the chi-square 99.9 % quantile (3 dof) is rejected and counted (status "gps-outlier").
+Filtered, not smoothed: a keyframe's position is the estimate at its time.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from factors.projection import Calibration
+from fusion.pipeline import FusionPipeline, Keyframe, KeyframeReport, PipelineConfig
+
+log = logging.getLogger(__name__)
+
+GPS_SIGMA = 3.35  # m per axis (benchmarks.gps_model's stationary error)
+GATE = chi2.ppf(0.999, 3)
+
+
+def _rz(psi: float) -> np.ndarray:
+    c, s = np.cos(psi), np.sin(psi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class EKFEstimator:
+    name = "ekf"
+
+    def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
+                 gps_sigma: float = GPS_SIGMA, position_noise: tuple[float, float] = (0.05, 0.02),
+                 heading_noise: float = 0.003, scale_noise: float = 0.003):
+        self.front = FusionPipeline(calibration, None, config, seed, name="ekf-odometry")
+        self.R_gps = np.eye(3) * gps_sigma**2
+        self.position_noise, self.heading_noise, self.scale_noise = position_noise, heading_noise, scale_noise
+        self.filter: ExtendedKalmanFilter | None = None
+        self._positions: list[np.ndarray] = []
+        self._last_sfm: np.ndarray | None = None
+        self.rejected = 0
+
+    def positions(self) -> np.ndarray:
+        if self.filter is None:  # never registered: the SfM's own positions
+            return self.front.positions()
+        out = self.front.positions()
+        start = self._start
+        out[start:] = np.array(self._positions)
+        return out
+
+    def rotations(self) -> None:
+        return None
+
+    def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
+        t0 = time.perf_counter()
+        report = self.front.add_keyframe(keyframe)
+        t1 = time.perf_counter()
+        j = keyframe.index
+        if self.front.registration is not None and self.filter is None:
+            self._start = j
+            self._init(self.front.positions()[j])
+            report.status = "registered"
+        elif self.filter is not None:
+            report.status = self._step(j, keyframe.gps)
+        if self.filter is not None:
+            self._positions.append(self.filter.x[:3].copy())
+        report.stages["fusion"] = time.perf_counter() - t1
+        report.seconds = time.perf_counter() - t0
+        return report
+
+    def _init(self, position: np.ndarray) -> None:
+        f = ExtendedKalmanFilter(dim_x=5, dim_z=3)
+        f.x = np.r_[position, 0.0, 0.0]
+        f.P = np.diag([*(np.full(3, GPS_SIGMA**2)), 0.05**2, 0.05**2])
+        self.filter = f
+        self._last_sfm = position.copy()
+
+    def _step(self, j: int, gps: np.ndarray | None) -> str:
+        f = self.filter
+        sfm = self.front.positions()[j]
+        u = sfm - self._last_sfm
+        self._last_sfm = sfm.copy()
+        # predict (our motion model; filterpy's predict is linear)
+        p, psi, l = f.x[:3], f.x[3], f.x[4]
+        Rz = _rz(psi)
+        step = np.exp(l) * Rz @ u
+        F = np.eye(5)
+        dRz = np.array([[-np.sin(psi), -np.cos(psi), 0.0], [np.cos(psi), -np.sin(psi), 0.0], [0.0, 0.0, 0.0]])
+        F[:3, 3] = np.exp(l) * dRz @ u
+        F[:3, 4] = step
+        d = float(np.linalg.norm(u))
+        a, b = self.position_noise
+        Q = np.diag([*(np.full(3, (a * d + b) ** 2)), self.heading_noise**2 * d, self.scale_noise**2 * d])
+        f.x = np.r_[p + step, psi, l]
+        f.P = F @ f.P @ F.T + Q
+        if gps is None:
+            return "no-gps"
+        H = np.hstack([np.eye(3), np.zeros((3, 2))])
+        y = gps - f.x[:3]
+        S = H @ f.P @ H.T + self.R_gps
+        if y @ np.linalg.solve(S, y) > GATE:
+            self.rejected += 1
+            return "gps-outlier"
+        f.update(gps, HJacobian=lambda x: H, Hx=lambda x: x[:3], R=self.R_gps)
+        return "fused"

@@ -1,0 +1,208 @@
+"""iSAM2 baseline: the same keyframes and reprojection factors as the SfM, plus GPS factors, smoothed
+incrementally over the whole sequence (no window), as a GTSAM user would build it.
+
+The SfM front end (``fusion.sfm``) gives data association and initial values: each new keyframe's
+pose by P3P RANSAC, its new points by triangulation and their refinement by the local BA. Only
+well-conditioned points enter the graph (three views, a 2 degree triangulation angle): iSAM2 throws
+``IndeterminantLinearSystemException`` on forward motion otherwise (design.md Sec. 5). At the
+registration in the GPS frame (Sec. 5.1) the map so far becomes iSAM2's first update, then
+every keyframe adds its projection factors (Huber-robust, 1 px) and a ``GPSFactor``. iSAM2's current
+estimate of the recent keyframes and points is written back to the front end, so that tracking
+continues in the GPS-corrected frame. If an update still fails, iSAM2 is rebuilt from all earlier
+factors at the front end's values, without that keyframe's new points (logged; status "recovered").
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+
+from factors.projection import Calibration
+from fusion.pipeline import FusionPipeline, Keyframe, KeyframeReport, PipelineConfig
+
+log = logging.getLogger(__name__)
+
+MIN_ANGLE_DEG = 2.0  # points enter the graph with three views and this triangulation angle at least
+GPS_SIGMA = 3.35  # m per axis: the GPS model's stationary error (sqrt(3.2^2 + 1.0^2), benchmarks.gps_model)
+
+
+class ISAM2Estimator:
+    name = "isam2"
+
+    def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
+                 gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 0.05):
+        self.front = FusionPipeline(calibration, None, config, seed, name="isam2-front")
+        self.calibration = calibration.to_gtsam()
+        self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
+                                                    gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))
+        self.gps_noise = gtsam.noiseModel.Isotropic.Sigma(3, gps_sigma)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(relinearize_threshold)
+        params.relinearizeSkip = 1
+        self.params = params
+        self.isam: gtsam.ISAM2 | None = None
+        self.in_graph_points: set[int] = set()
+        self.all_factors = gtsam.NonlinearFactorGraph()  # for a rebuild after a failed update
+        self.update_seconds: list[float] = []
+
+    # --- Estimator -------------------------------------------------------------------------------
+    def positions(self) -> np.ndarray:
+        self._refresh_all()
+        return self.front.positions()
+
+    def rotations(self) -> np.ndarray:
+        self._refresh_all()
+        return self.front.rotations()
+
+    def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
+        t0 = time.perf_counter()
+        front = self.front
+        report = front.add_keyframe(keyframe)
+        j = keyframe.index
+        t1 = time.perf_counter()
+        if front.registration is not None and report.status != "failed":
+            if self.isam is None:
+                self._start(j)
+                report.status = "registered"
+            else:
+                report.status = self._update(j, keyframe)
+        report.stages["fusion"] = time.perf_counter() - t1
+        report.seconds = time.perf_counter() - t0
+        return report
+
+    # --- iSAM2 ------------------------------------------------------------------------------------
+    def _start(self, j: int) -> None:
+        """The first update: every posed keyframe so far, its points and GPS, a prior on keyframe 0."""
+        sfm = self.front.sfm
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for k in range(j + 1):
+            values.insert(X(k), gtsam.Pose3(gtsam.Rot3(sfm.R[k]), sfm.t[k]))
+            self._add_gps(graph, k)
+        graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)),
+                                         gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), np.full(3, 1.0)])))
+        for k in range(j + 1):
+            self._add_observations(graph, values, k)
+        self._commit(graph, values)
+
+    def _update(self, j: int, keyframe: Keyframe) -> str:
+        sfm = self.front.sfm
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        values.insert(X(j), gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j]))
+        self._add_gps(graph, j)
+        # a constant-velocity prior keeps a keyframe with few points well-posed
+        graph.add(gtsam.BetweenFactorPose3(X(j - 1), X(j), gtsam.Pose3(gtsam.Rot3(sfm.R[j - 1]), sfm.t[j - 1])
+                                           .between(gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j])),
+                                           gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+        self._add_observations(graph, values, j)
+        status = "fused" if keyframe.gps is not None else "no-gps"
+        if not self._commit(graph, values):
+            status = "recovered"
+        self._write_back(j)
+        return status
+
+    def _add_gps(self, graph: gtsam.NonlinearFactorGraph, k: int) -> None:
+        gps = self.front.gps[k]
+        if gps is not None:
+            graph.add(gtsam.GPSFactor(X(k), gps, self.gps_noise))
+
+    def _add_observations(self, graph, values, k: int) -> None:
+        """Projection factors of keyframe k's inlier observations of well-conditioned points; a point
+        enters the graph with all its inlier views at once (never with a single one)."""
+        sfm = self.front.sfm
+        o = sfm.obs[k]
+        for i in np.flatnonzero((o.point >= 0) & o.inlier):
+            p = int(o.point[i])
+            if not sfm.alive[p]:
+                continue
+            if p not in self.in_graph_points:
+                views = self._views(p, k)
+                if len(views) < 3 or self._angle(p, views) < MIN_ANGLE_DEG:
+                    continue  # ill-conditioned: kept out of the graph
+                values.insert(L(p), sfm.points[p])
+                self.in_graph_points.add(p)
+                for kk, ii in views:
+                    graph.add(gtsam.GenericProjectionFactorCal3_S2(sfm.obs[kk].uv[ii], self.pixel, X(kk), L(p),
+                                                                   self.calibration))
+            else:
+                graph.add(gtsam.GenericProjectionFactorCal3_S2(o.uv[i], self.pixel, X(k), L(p), self.calibration))
+
+    def _angle(self, p: int, views: list[tuple[int, int]]) -> float:
+        """Triangulation angle (degrees) between the first and last views of point p."""
+        sfm = self.front.sfm
+        a, b = sfm.points[p] - sfm.t[views[0][0]], sfm.points[p] - sfm.t[views[-1][0]]
+        return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
+
+    def _views(self, p: int, k: int) -> list[tuple[int, int]]:
+        sfm = self.front.sfm
+        out = []
+        for kk in range(max(0, k - sfm.config.max_track_span + 1), k + 1):
+            o = sfm.obs[kk]
+            hit = np.flatnonzero((o.point == p) & o.inlier)
+            out.extend((kk, int(i)) for i in hit)
+        return out
+
+    def _commit(self, graph, values) -> bool:
+        """iSAM2 update; on failure, iSAM2 is rebuilt from all earlier factors plus this batch's
+        pose factors (its new points are left out) at the front end's current values."""
+        t0 = time.perf_counter()
+        new_points = {int(gtsam.Symbol(k).index()) for k in values.keys() if gtsam.Symbol(k).chr() == ord("l")}
+        try:
+            if self.isam is None:
+                self.isam = gtsam.ISAM2(self.params)
+            self.isam.update(graph, values)
+            self.all_factors.push_back(graph)
+            ok = True
+        except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
+            log.warning("iSAM2 update failed (%s): rebuilt without this keyframe's new points",
+                        " ".join(str(exc).split())[:80])
+            self.in_graph_points -= new_points
+            for i in range(graph.size()):
+                factor = graph.at(i)
+                if not any(gtsam.Symbol(k).chr() == ord("l") and int(gtsam.Symbol(k).index()) in new_points
+                           for k in factor.keys()):
+                    self.all_factors.add(factor)
+            self.isam = gtsam.ISAM2(self.params)
+            self.isam.update(self.all_factors, self._map_values())
+            ok = False
+        self.update_seconds.append(time.perf_counter() - t0)
+        return ok
+
+    def _map_values(self) -> gtsam.Values:
+        sfm = self.front.sfm
+        values = gtsam.Values()
+        keys = set(self.all_factors.keyVector())
+        for k in range(sfm.n_keyframes):
+            if X(k) in keys:
+                values.insert(X(k), gtsam.Pose3(gtsam.Rot3(sfm.R[k]), sfm.t[k]))
+        for p in self.in_graph_points:
+            if L(p) in keys:
+                values.insert(L(p), sfm.points[p])
+        return values
+
+    def _write_back(self, j: int) -> None:
+        """iSAM2's estimate of the recent keyframes and their points into the front end's map."""
+        sfm = self.front.sfm
+        lo = max(0, j - sfm.config.N)
+        for k in range(lo, j + 1):
+            if self.isam.valueExists(X(k)):
+                pose = self.isam.calculateEstimatePose3(X(k))
+                sfm.R[k], sfm.t[k] = pose.rotation().matrix(), pose.translation()
+        for k in range(max(0, j - 2), j + 1):
+            o = sfm.obs[k]
+            for p in np.unique(o.point[o.point >= 0]):
+                if int(p) in self.in_graph_points:
+                    sfm.points[p] = self.isam.calculateEstimatePoint3(L(int(p)))
+
+    def _refresh_all(self) -> None:
+        if self.isam is None:
+            return
+        estimate = self.isam.calculateEstimate()
+        sfm = self.front.sfm
+        for k in range(sfm.n_keyframes):
+            if estimate.exists(X(k)):
+                pose = estimate.atPose3(X(k))
+                sfm.R[k], sfm.t[k] = pose.rotation().matrix(), pose.translation()
