@@ -3,8 +3,9 @@ incrementally over the whole sequence (no window), as a GTSAM user would build i
 
 The SfM front end (``fusion.sfm``) gives data association and initial values: each new keyframe's
 pose by P3P RANSAC, its new points by triangulation and their refinement by the local BA. Only
-well-conditioned points enter the graph (three views, a 2 degree triangulation angle): iSAM2 throws
-``IndeterminantLinearSystemException`` on forward motion otherwise (design.md Sec. 5). At the
+well-conditioned points enter the graph (three views, a 2 degree triangulation angle), each weakly
+anchored (a 100 m prior): iSAM2 throws ``IndeterminantLinearSystemException`` on forward motion
+otherwise (design.md Sec. 5). At the
 registration in the GPS frame (Sec. 5.1) the map so far becomes iSAM2's first update, then
 every keyframe adds its projection factors (Huber-robust, 1 px) and a ``GPSFactor``. iSAM2's current
 estimate of the recent keyframes and points is written back to the front end, so that tracking
@@ -27,6 +28,7 @@ from fusion.pipeline import FusionPipeline, Keyframe, KeyframeReport, PipelineCo
 log = logging.getLogger(__name__)
 
 MIN_ANGLE_DEG = 2.0  # points enter the graph with three views and this triangulation angle at least
+POINT_ANCHOR_SIGMA = 100.0  # m: a prior on each point at its triangulation, too weak to bias it
 GPS_SIGMA = 3.35  # m per axis: the GPS model's stationary error (sqrt(3.2^2 + 1.0^2), benchmarks.gps_model)
 
 
@@ -34,15 +36,16 @@ class ISAM2Estimator:
     name = "isam2"
 
     def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
-                 gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 0.05):
+                 gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 0.5, relinearize_skip: int = 10):
         self.front = FusionPipeline(calibration, None, config, seed, name="isam2-front")
         self.calibration = calibration.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
                                                     gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))
         self.gps_noise = gtsam.noiseModel.Isotropic.Sigma(3, gps_sigma)
+        self.point_anchor = gtsam.noiseModel.Isotropic.Sigma(3, POINT_ANCHOR_SIGMA)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = relinearize_skip
         self.params = params
         self.isam: gtsam.ISAM2 | None = None
         self.in_graph_points: set[int] = set()
@@ -123,6 +126,9 @@ class ISAM2Estimator:
                 if len(views) < 3 or self._angle(p, views) < MIN_ANGLE_DEG:
                     continue  # ill-conditioned: kept out of the graph
                 values.insert(L(p), sfm.points[p])
+                # a weak anchor: a point that turns behind a camera (zero Jacobian) or loses its
+                # parallax would make the system indeterminate
+                graph.add(gtsam.PriorFactorPoint3(L(p), sfm.points[p], self.point_anchor))
                 self.in_graph_points.add(p)
                 for kk, ii in views:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(sfm.obs[kk].uv[ii], self.pixel, X(kk), L(p),

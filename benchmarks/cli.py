@@ -128,6 +128,34 @@ def format_run_summary(summary: dict, out) -> str:
     ])
 
 
+# --- reproduce and check ------------------------------------------------------------------------
+def cmd_reproduce(args) -> None:
+    from .reproduce import ReproduceConfig, reproduce
+
+    config = ReproduceConfig.from_dict(load_toml(args.config) if args.config else {})
+    jobs = args.jobs or max(1, os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    written = reproduce(args.out, config, args.scenario, args.quick, jobs, args.dask_scheduler,
+                        report=lambda line: print(line, flush=True))
+    print(f"reproduce finished in {time.perf_counter() - t0:.0f} s; wrote to {args.out}/: {', '.join(written)} "
+          f"and runs/<run>/ (trajectory.tum, trajectory.kitti, keyframes.csv, summary.json)")
+
+
+def cmd_check(args) -> None:
+    from .reproduce import check
+
+    problems = check(args.runs, args.reference, args.rtol, args.atol, args.atol_ratio)
+    for line in problems:
+        print(line)
+    if problems:
+        raise CheckFailed(f"{len(problems)} mismatch(es) against {args.reference}")
+    print(f"{args.runs} matches {args.reference} (rtol {args.rtol}, atol {args.atol} m, ratio atol {args.atol_ratio})")
+
+
+class CheckFailed(Exception):
+    pass
+
+
 class _progress:
     """A tqdm bar on a terminal, nothing otherwise; call it with the current count."""
 
@@ -176,6 +204,23 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="seed of the RANSAC draws")
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
+
+    rep = sub.add_parser("reproduce", help="the paper's Tables 1-4 and Figures 2-4 on a scenario")
+    rep.add_argument("--config", type=Path, help="TOML overriding the runs (methods, k, sweep, scenario_config)")
+    rep.add_argument("--scenario", type=Path, help="an existing scenario directory (default: simulate one)")
+    rep.add_argument("--quick", action="store_true", help="the short scenario (a few minutes)")
+    rep.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
+    rep.add_argument("--dask-scheduler", metavar="ADDRESS", help="send the runs to a Dask distributed cluster")
+    rep.add_argument("--out", type=Path, required=True)
+    rep.set_defaults(func=cmd_reproduce)
+
+    chk = sub.add_parser("check", help="compare a runs.csv with reference results")
+    chk.add_argument("runs", type=Path)
+    chk.add_argument("reference", type=Path)
+    chk.add_argument("--rtol", type=float, default=0.25)
+    chk.add_argument("--atol", type=float, default=0.75, help="m")
+    chk.add_argument("--atol-ratio", type=float, default=0.03, help="for the image-error ratios")
+    chk.set_defaults(func=cmd_check)
     return parser
 
 
@@ -189,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     except (InputError, FusionError) as exc:
         print(f"gpsfusion: error: {exc}", file=sys.stderr)
         return 2
+    except CheckFailed as exc:
+        print(f"gpsfusion: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("gpsfusion: interrupted", file=sys.stderr)
         return 130

@@ -1,0 +1,110 @@
+"""The sequence level: registration, the local BA, every method end to end on a short drive."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from benchmarks.runner import METHODS, RunSpec, run
+from benchmarks.simulate import SimulationConfig, simulate
+from fusion.registration import Similarity, register, similarity_from_points
+
+DRIVE = {"route": [["straight", 120], ["turn", 90, 10], ["straight", 100]], "scene": {"vehicles": 4}}
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return simulate(SimulationConfig.from_dict(DRIVE))
+
+
+@pytest.fixture(scope="module")
+def runs(drive, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    return {m: (run(RunSpec(m, k=30), drive, out / m), out / m) for m in METHODS}
+
+
+def test_registration_recovers_a_known_similarity():
+    """Noise-free: SfM = a similarity of the truth, with level camera x-axes and horizontal motion."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0, 12, 20)
+    truth = np.column_stack([1.2 * t, 0.4 * t + 0.05 * t**2, np.zeros_like(t)])
+    heading = np.arctan2(np.gradient(truth[:, 1]), np.gradient(truth[:, 0]))
+    body = Rotation.from_euler("z", heading)
+    from benchmarks.trajectory import R_BODY_CAMERA
+
+    R_true = body.as_matrix() @ R_BODY_CAMERA
+    secret = Similarity(0.137, Rotation.from_rotvec(rng.standard_normal(3)).as_matrix(), rng.standard_normal(3) * 5)
+    inverse = secret.inverse()
+    sfm_centres = inverse.apply(truth)
+    sfm_rotations = np.einsum("ij,njk->nik", inverse.R, R_true)
+    found = register(sfm_centres, sfm_rotations, truth[[0] * (len(t) - 1) + [-1]])
+    np.testing.assert_allclose(found.apply(sfm_centres), truth, atol=1e-6)
+    assert found.scale == pytest.approx(secret.scale, rel=1e-6)
+    np.testing.assert_allclose(found.R, secret.R, atol=1e-6)
+
+
+def test_similarity_from_points_exact():
+    rng = np.random.default_rng(0)
+    S = Similarity(2.5, Rotation.random(random_state=1).as_matrix(), np.array([10.0, -3.0, 2.0]))
+    a = rng.standard_normal((6, 3))
+    T = similarity_from_points(a, S.apply(a))
+    assert T.scale == pytest.approx(2.5, rel=1e-12)
+    np.testing.assert_allclose(T.R, S.R, atol=1e-12)
+
+
+def test_local_ba_never_increases_e(drive):
+    from fusion.sfm import IncrementalSfM
+    from fusion.strategies import levenberg_marquardt
+
+    m = drive.measurements
+    bounds = np.searchsorted(m.obs_keyframe, np.arange(m.n_keyframes + 1))
+    sfm = IncrementalSfM(drive.camera.calibration)
+    for j in range(30):
+        sfm.add_keyframe(m.keyframe_time[j], m.obs_track[bounds[j]:bounds[j + 1]], m.obs_uv[bounds[j]:bounds[j + 1]])
+    window = sfm.window(np.arange(20, 30), np.arange(10, 30))
+
+    def step(lin, lam, e, c):
+        return lin.solve(lin.diagonal() * lam, -lin.g)
+
+    _, e, _, trace = levenberg_marquardt(window.model, window.state, lambda x: np.zeros(0), lambda e, c: e,
+                                         step, 10, 1e-3, 10.0, 0.0)
+    errors = [window.model.error(window.state)] + [r.e for r in trace]
+    assert all(b <= a for a, b in zip(errors, errors[1:]))
+
+
+def test_every_method_end_to_end(runs, drive):
+    n = drive.measurements.n_keyframes
+    for method, (summary, out) in runs.items():
+        rows = pd.read_csv(out / "keyframes.csv")
+        assert len(rows) == n, method
+        assert np.all(np.isfinite(rows[["x", "y", "z"]].to_numpy())), method  # never a NaN position
+        tum = np.loadtxt(out / "trajectory.tum")
+        assert tum.shape == (n, 8) and np.all(np.isfinite(tum))
+        assert json.loads((out / "summary.json").read_text())["keyframes"] == n
+        assert summary["failures"] == 0, (method, summary["statuses"])
+
+
+def test_fusion_beats_sfm_and_stays_near_gps(runs):
+    sfm = runs["sfm"][0]["location_error_gt_m"]["mean"]
+    gps = runs["gps"][0]["location_error_gt_m"]["mean"]
+    for method in ("uba", "iba", "eba", "isam2", "ekf"):
+        summary = runs[method][0]
+        assert summary["location_error_gt_m"]["mean"] < sfm, method
+        assert summary["location_error_gt_m"]["mean"] < 3.0 * gps + 3.0, method
+
+
+def test_image_error_of_fusion_stays_near_sfm(runs):
+    """Sec. 5.2: the ratio e_method / e_sfm per keyframe stays close to 1 (e < e_t = 1.05^2 e(x*))."""
+    sfm = pd.read_csv(runs["sfm"][1] / "keyframes.csv")["rms_px"]
+    for method in ("uba", "iba", "eba"):
+        ratio = (pd.read_csv(runs[method][1] / "keyframes.csv")["rms_px"] / sfm).dropna()
+        assert len(ratio) > 10 and ratio.mean() < 1.2, method
+
+
+def test_eba_statuses_and_alpha(runs):
+    rows = pd.read_csv(runs["eba"][1] / "keyframes.csv")
+    fused = rows[rows.status == "fused"]
+    assert len(fused) > 0.5 * len(rows)
+    assert fused["alpha"].between(0.0, 1.0).all()
