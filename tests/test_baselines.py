@@ -1,0 +1,55 @@
+"""iSAM2 and EKF baselines: perfect GPS is tracked; without GPS the EKF follows the SfM motion."""
+
+import numpy as np
+import pytest
+
+from baselines.ekf import EKFEstimator, _rz
+from baselines.isam2 import ISAM2Estimator
+from benchmarks.runner import gps_at_keyframes, keyframes
+from benchmarks.simulate import SimulationConfig, simulate
+from fusion.pipeline import Keyframe, PipelineConfig
+
+PERFECT = {"route": [["straight", 100], ["turn", 90, 10], ["straight", 80]], "scene": {"vehicles": 0},
+           "gps": {"sigma_markov": 0.0, "sigma_white": 0.05, "excursions_per_hour": 0.0}}
+
+
+@pytest.fixture(scope="module")
+def perfect():
+    return simulate(SimulationConfig.from_dict(PERFECT))
+
+
+def feed(estimator, scenario, gps_off_after=None):
+    gps, _ = gps_at_keyframes(scenario)
+    for kf in keyframes(scenario, gps):
+        if gps_off_after is not None and kf.index > gps_off_after:
+            kf = Keyframe(kf.index, kf.time, kf.tracks, kf.uv, None)
+        estimator.add_keyframe(kf)
+    return estimator.positions()
+
+
+@pytest.mark.parametrize("cls", [EKFEstimator, ISAM2Estimator], ids=["ekf", "isam2"])
+def test_perfect_gps_and_tiny_sigma_track_ground_truth(perfect, cls):
+    estimator = cls(perfect.camera.calibration, PipelineConfig(k=20), gps_sigma=0.1)
+    positions = feed(estimator, perfect)
+    truth = perfect.keyframe_groundtruth().positions
+    err = np.linalg.norm(positions - truth, axis=1)
+    late = err[len(err) // 3 :]  # after the registration transient
+    print(f"{cls.name}: error vs ground truth with a 5 cm GPS: mean {late.mean():.3f} m, max {late.max():.3f} m")
+    assert late.mean() < 0.3 and late.max() < 1.0
+
+
+def test_ekf_without_gps_follows_the_sfm_motion(perfect):
+    estimator = EKFEstimator(perfect.camera.calibration, PipelineConfig(k=20))
+    positions = feed(estimator, perfect, gps_off_after=40)
+    sfm = estimator.front.positions()
+    # no update after keyframe 40: the filter integrates the SfM motion, rotated and scaled by its
+    # (now frozen) heading and scale corrections
+    # (now frozen) heading and scale corrections. The SfM's local BA later refines the positions it
+    # gave at the time, so the comparison is on the stretch's shape, to 5 % of its length.
+    psi, log_scale = estimator.filter.x[3], estimator.filter.x[4]
+    expected = np.exp(log_scale) * np.diff(sfm[40:], axis=0) @ _rz(psi).T
+    got = np.diff(positions[40:], axis=0)
+    length = np.linalg.norm(expected, axis=1).sum()
+    drift = np.linalg.norm(np.cumsum(got - expected, axis=0), axis=1).max()
+    print(f"EKF without GPS: {drift:.2f} m from the SfM's motion over {length:.0f} m")
+    assert drift < 0.05 * length
