@@ -139,6 +139,11 @@ def cmd_reproduce(args) -> None:
                         report=lambda line: print(line, flush=True))
     print(f"reproduce finished in {time.perf_counter() - t0:.0f} s; wrote to {args.out}/: {', '.join(written)} "
           f"and runs/<run>/ (trajectory.tum, trajectory.kitti, keyframes.csv, summary.json)")
+    if args.update_reference:
+        from .reproduce import update_reference
+
+        target = update_reference(args.out, quick=args.quick)
+        print(f"reference results updated in {target}/")
 
 
 def cmd_check(args) -> None:
@@ -212,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
     rep.add_argument("--dask-scheduler", metavar="ADDRESS", help="send the runs to a Dask distributed cluster")
     rep.add_argument("--out", type=Path, required=True)
+    rep.add_argument("--update-reference", action="store_true",
+                     help="copy the resulting CSVs to benchmarks/reference/ (re-baseline)")
     rep.set_defaults(func=cmd_reproduce)
 
     chk = sub.add_parser("check", help="compare a runs.csv with reference results")

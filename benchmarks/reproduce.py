@@ -306,6 +306,29 @@ def reproduce(out: Path, config: ReproduceConfig, scenario_dir: Path | None, qui
     return written
 
 
+REFERENCE = Path(__file__).parent / "reference"
+
+
+def update_reference(out: Path, quick: bool) -> Path:
+    """Copy runs.csv and the tables of ``out`` to benchmarks/reference/, with meta.json recording
+    the versions and seeds they came from."""
+    import shutil
+
+    REFERENCE.mkdir(exist_ok=True)
+    for name in ("runs", "table1", "table2", "table3", "table4"):
+        shutil.copyfile(Path(out) / f"{name}.csv", REFERENCE / f"{name}.csv")
+    runs = pd.read_csv(Path(out) / "runs.csv")
+    from .scenario import read_scenario
+
+    scenario_dir = Path(out) / "scenario"
+    seed = read_scenario(scenario_dir).seed if scenario_dir.exists() else None
+    meta = {"command": f"gpsfusion reproduce {'--quick ' if quick else ''}--out OUT --update-reference",
+            "scenario_seed": seed, "run_seeds": sorted(set(int(s) for s in runs["seed"])), "versions": versions(),
+            "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")}
+    (REFERENCE / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return REFERENCE
+
+
 # --- check against reference results ------------------------------------------------------------------
 ACCURACY = ("m_gps", "max_gps", "m_gt", "max_gt", "m_2d", "max_2d")
 EXACT = ("keyframes", "failures")

@@ -31,7 +31,7 @@ def test_registration_recovers_a_known_similarity():
     t = np.linspace(0, 12, 20)
     truth = np.column_stack([1.2 * t, 0.4 * t + 0.05 * t**2, np.zeros_like(t)])
     heading = np.arctan2(np.gradient(truth[:, 1]), np.gradient(truth[:, 0]))
-    body = Rotation.from_euler("z", heading)
+    body = Rotation.from_euler("z", heading[:, None])
     from benchmarks.trajectory import R_BODY_CAMERA
 
     R_true = body.as_matrix() @ R_BODY_CAMERA
