@@ -112,6 +112,8 @@ class FusionPipeline:
         report = KeyframeReport(j, keyframe.time, "sfm")
         try:
             posed = self.sfm.add_keyframe(keyframe.time, keyframe.tracks, keyframe.uv)
+            if self.sfm.predicted_run:
+                report.status = "pose-predicted"
         except SfMFailure as exc:
             log.warning("%s", exc)
             self._hold_pose(j)
@@ -125,7 +127,10 @@ class FusionPipeline:
                 report.status = "registered"
         t_fusion = time.perf_counter()
         if self.registration is not None and posed and report.status != "failed":
+            predicted = report.status == "pose-predicted"
             self._fusion_step(j, report)
+            if predicted and report.status in ("sfm", "fused"):
+                report.status += "+pose-predicted"
         stages = {k: v - before[k] for k, v in vars(self.sfm.stage).items()}
         stages["fusion"] = time.perf_counter() - t_fusion
         report.stages = stages

@@ -42,6 +42,7 @@ class SfMConfig:
     init_min_parallax: float = 12.0  # px, median displacement between the two initial keyframes
     init_min_matches: int = 60
     max_track_span: int = 5  # tracks are at most this many keyframes long (Sec. 4.3)
+    max_predicted: int = 5  # keyframes in a row that may take the constant-velocity pose when P3P fails
 
 
 @dataclass
@@ -101,6 +102,7 @@ class IncrementalSfM:
         self.alive = np.zeros(0, bool)
         self.track_point: dict[int, int] = {}
         self.initialised = False
+        self.predicted_run = 0  # keyframes in a row whose pose came from the motion model
         self.stage = StageTimes()
 
     # --- public -------------------------------------------------------------------------------
@@ -192,7 +194,19 @@ class IncrementalSfM:
     def _process(self, j: int) -> None:
         cfg = self.config
         t0 = time.perf_counter()
-        self._estimate_pose(j)
+        try:
+            self._estimate_pose(j)
+            self.predicted_run = 0
+        except SfMFailure as exc:
+            # documented fallback: the constant-velocity pose, refined by the local BA below with
+            # whatever observations there are (new points are triangulated from it); after
+            # max_predicted keyframes in a row the failure is reported
+            if self.predicted_run >= cfg.max_predicted or j < 2:
+                raise
+            self.predicted_run += 1
+            self.R[j], self.t[j] = self._predict_pose(j)
+            self.posed[j] = True
+            log.info("%s: constant-velocity pose used", exc)
         t1 = time.perf_counter()
         self._triangulate(j)
         t2 = time.perf_counter()
