@@ -50,6 +50,8 @@ def cmd_simulate(args) -> None:
     data = load_toml(args.config) if args.config else {}
     if args.seed is not None:
         data["seed"] = args.seed
+    if args.faults:
+        data["faults"] = load_toml(args.faults)
     config = SimulationConfig.from_dict(data)
     if args.dataset:
         if args.trajectory:
@@ -196,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--dataset", choices=["kitti00", "kitti00-lowcost", "comma2k19"],
                      help="real data: KITTI-00 features with their GPS (or low-cost GPS), or the comma2k19 minute")
     sim.add_argument("--seed", type=int)
+    sim.add_argument("--faults", type=Path, help="TOML of injected faults (benchmarks/faults.py)")
     sim.add_argument("--out", type=Path, required=True)
     sim.set_defaults(func=cmd_simulate)
 

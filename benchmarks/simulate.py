@@ -25,6 +25,7 @@ from factors.projection import Calibration
 from fusion.geodesy import LocalFrame
 
 from .errors import InputError
+from .faults import FaultConfig, corrupt_log, gps_errors_with_faults
 from .gps_model import GPSModel, simulate_gps
 from .scenario import Camera, Measurements, Scenario, Truth
 from .trajectory import R_BODY_CAMERA, Trajectory
@@ -119,6 +120,7 @@ class SimulationConfig:
     keyframes: KeyframeConfig = KeyframeConfig()
     noise: NoiseConfig = NoiseConfig()
     gps: GPSModel = GPSModel()
+    faults: FaultConfig = FaultConfig()
 
     @classmethod
     def from_dict(cls, data: dict) -> "SimulationConfig":
@@ -126,7 +128,9 @@ class SimulationConfig:
         return _from_dict(cls, data, "config")
 
     def to_dict(self) -> dict:
-        return _plain(asdict(self))
+        out = _plain(asdict(self))
+        out["faults"] = self.faults.to_dict()
+        return out
 
 
 def _from_dict(cls, data: dict, where: str):
@@ -140,7 +144,9 @@ def _from_dict(cls, data: dict, where: str):
     default = cls()
     for name, value in data.items():
         current = getattr(default, name)
-        if is_dataclass(current):
+        if isinstance(current, FaultConfig):
+            kwargs[name] = FaultConfig.from_dict(value, f"{where}.{name}")
+        elif is_dataclass(current):
             kwargs[name] = _from_dict(type(current), value, f"{where}.{name}")
         elif isinstance(current, tuple):
             if not isinstance(value, (list, tuple)) or len(value) != len(current):
@@ -249,6 +255,10 @@ def route_trajectory(config: SimulationConfig, rng: np.random.Generator) -> Traj
     step = 0.05
     path, heading, stops = route_path(config.route, step)
     t_path = speed_profile(path, heading, stops, config.motion, step)
+    if config.faults.motion.stops:  # a fault: extra long stops, at drive times of the plain drive
+        s_path = np.arange(len(path)) * step
+        extra = [(float(np.interp(t_stop, t_path, s_path)), dwell) for t_stop, dwell in config.faults.motion.stops]
+        t_path = speed_profile(path, heading, sorted(stops + extra), config.motion, step)
     t = np.arange(0.0, t_path[-1], 1.0 / config.camera.frame_rate)
     s = np.interp(t, t_path, np.arange(len(path)) * step)
     xy = np.column_stack([np.interp(s, np.arange(len(path)) * step, path[:, i]) for i in range(2)])
@@ -477,7 +487,11 @@ class Camera3D:
         v = cam.fy * q[:, 1] / zs + cam.cy
         facing = np.einsum("ij,ij->i", nrm, -d) >= 0.0
         ok = (z > kc.min_depth) & (z < kc.max_depth) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height) & facing
-        ok &= self.rng.random(len(ids)) < kc.detection_rate
+        rate = kc.detection_rate
+        for start, duration, low in self.cfg.faults.motion.few_matches:  # a fault: poor texture
+            if start <= self.trajectory.t[frame] < start + duration:
+                rate = low
+        ok &= self.rng.random(len(ids)) < rate
         # the detector: at most `per_cell` corners in each cell of a grid over the image, the
         # strongest ones (bucketing: features spread over the image, as a real front end's)
         idx = np.flatnonzero(ok)
@@ -608,8 +622,8 @@ def simulate(config: SimulationConfig, trajectory: Trajectory | None = None, gps
     poses in the local frame at any rate). ``gps_fixes`` (t, xyz) replaces the simulated GPS (a real
     receiver's log)."""
     # one independent stream per component: changing the scene does not change the GPS, and so on
-    rng_motion, rng_scene, rng_camera, rng_tracks, rng_gps = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(5))
+    rng_motion, rng_scene, rng_camera, rng_tracks, rng_gps, rng_faults = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(6))
     cam = config.camera
     if trajectory is None:
         trajectory = route_trajectory(config, rng_motion)
@@ -634,6 +648,8 @@ def simulate(config: SimulationConfig, trajectory: Trajectory | None = None, gps
     if gps_fixes is None:
         fixes = simulate_gps(config.gps, trajectory.t[-1], trajectory.position_at, rng_gps)
         gps_t, gps_xyz = fixes.t, fixes.xyz
+        extra, keep = gps_errors_with_faults(config.faults.gps, gps_t, rng_faults)
+        gps_t, gps_xyz = gps_t[keep], (gps_xyz + extra)[keep]
     else:
         gps_t, gps_xyz = gps_fixes
 
@@ -641,6 +657,7 @@ def simulate(config: SimulationConfig, trajectory: Trajectory | None = None, gps
     lat, lon, alt = frame.to_geodetic(gps_xyz)
     if not config.gps.three_d and gps_fixes is None:
         alt = np.zeros_like(alt)
+    gps_t, lat, lon, alt = corrupt_log(config.faults.gps, gps_t, lat, lon, alt, rng_faults)
     ground_truth = trajectory.at(np.arange(0.0, trajectory.t[-1], 0.1))  # 10 Hz
     measurements = Measurements(
         keyframe_time=trajectory.t[np.array(frames)], keyframe_frame=np.array(frames, np.int64),

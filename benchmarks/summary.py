@@ -13,7 +13,7 @@ def gps_errors(scenario: Scenario) -> np.ndarray:
     t = scenario.gps_t
     ok = np.isfinite(t) & (t >= gt.t[0]) & (t <= gt.t[-1]) & np.isfinite(scenario.gps_lat)
     xyz = scenario.origin.to_local(scenario.gps_lat[ok], scenario.gps_lon[ok], scenario.gps_alt[ok])
-    return np.linalg.norm((xyz - gt.at(t[ok]).positions)[:, :2], axis=1)
+    return np.linalg.norm((xyz - gt.position_at(t[ok]))[:, :2], axis=1)
 
 
 def scenario_summary(scenario: Scenario) -> list[str]:

@@ -119,8 +119,11 @@ class FusionPipeline:
             self._hold_pose(j)
             report.status = "failed"
             posed = []
-        if not self.sfm.initialised:
+            if self.sfm.initialised:
+                self.sfm.restart(j)
+        if not self.sfm.initialised and report.status != "failed":
             report.status = "init"
+            self._hold_pose(j)
         elif self.registration is None:
             self._try_register()
             if self.registration is not None:

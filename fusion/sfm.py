@@ -102,6 +102,8 @@ class IncrementalSfM:
         self.alive = np.zeros(0, bool)
         self.track_point: dict[int, int] = {}
         self.initialised = False
+        self.base = 0  # first keyframe of the current map (a restart moves it)
+        self.base_step = 1.0  # length of the initial baseline per keyframe (1: arbitrary scale)
         self.predicted_run = 0  # keyframes in a row whose pose came from the motion model
         self.stage = StageTimes()
 
@@ -126,6 +128,19 @@ class IncrementalSfM:
             return self._try_initialise()
         self._process(j)
         return [j]
+
+    def restart(self, j: int) -> None:
+        """The map is lost at keyframe j: re-initialise by two-view geometry from keyframe j + 1 on,
+        starting at the last pose and with the recent speed as the new baseline's scale (documented
+        fallback; the old points are dropped). Positions stay continuous, the scale approximately so."""
+        posed = [k for k in range(max(0, j - 10), j) if self.posed[k]]
+        steps = np.linalg.norm(np.diff(self.t[posed], axis=0), axis=1) if len(posed) > 1 else np.zeros(0)
+        self.base_step = float(np.median(steps)) if len(steps) and np.median(steps) > 0 else self.base_step
+        self.alive[:] = False
+        self.initialised = False
+        self.base = j + 1
+        self.predicted_run = 0
+        log.warning("map lost at keyframe %d: re-initialising from keyframe %d", j, j + 1)
 
     def centres(self) -> np.ndarray:
         return self.t.copy()
@@ -285,7 +300,7 @@ class IncrementalSfM:
         tracks = o.tracks[new]
         # all earlier views of these tracks (consecutive keyframes, at most max_track_span back)
         views: dict[int, list[tuple[int, int]]] = {int(tr): [] for tr in tracks}
-        for k in range(j - 1, max(-1, j - cfg.max_track_span), -1):
+        for k in range(j - 1, max(self.base - 1, j - cfg.max_track_span), -1):
             ok_ = self.obs[k]
             if not self.posed[k]:
                 break
@@ -371,24 +386,34 @@ class IncrementalSfM:
         enough parallax, at most max_track_span - 1 later), then P3P for those in between."""
         cfg = self.config
         j = self.n_keyframes - 1
-        a = 0
+        a = self.base
+        if j == a:
+            return []
         o_a, o_b = self.obs[a], self.obs[j]
         common, ia, ib = np.intersect1d(o_a.tracks, o_b.tracks, assume_unique=True, return_indices=True)
+        last = j >= a + cfg.max_track_span - 1
         if len(common) < cfg.init_min_matches:
-            if j >= cfg.max_track_span - 1:
+            if last:
+                self.base = j  # slide: try again from this keyframe
                 raise SfMFailure(f"initialisation: only {len(common)} matches between keyframes {a} and {j}")
             return []
         parallax = np.median(np.linalg.norm(o_a.uv[ia] - o_b.uv[ib], axis=1))
-        if parallax < cfg.init_min_parallax and j < cfg.max_track_span - 1:
+        if parallax < cfg.init_min_parallax and not last:
             return []
         pa, pb = o_a.uv[ia], o_b.uv[ib]
         E, mask = cv2.findEssentialMat(pa, pb, self.K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
         if E is None or E.shape != (3, 3):
             raise SfMFailure("initialisation: no essential matrix")
         _, R, tvec, mask = cv2.recoverPose(E, pa, pb, self.K, mask=mask)
-        # keyframe a: the world frame; keyframe j: x_j = R x_a + t, unit baseline
-        self.R[a], self.t[a] = np.eye(3), np.zeros(3)
-        self.R[j], self.t[j] = R.T, (-R.T @ tvec).ravel()
+        # keyframe a: the world frame (a restart: its last pose); keyframe j: x_j = R x_a + t with a
+        # baseline of base_step per keyframe (1: the arbitrary scale of the very first map)
+        if a == 0:
+            self.R[a], self.t[a] = np.eye(3), np.zeros(3)
+        else:
+            self.R[a], self.t[a] = self.R[a - 1], self.t[a - 1]
+        scale = self.base_step * (j - a) if a > 0 else 1.0
+        self.R[j] = self.R[a] @ R.T
+        self.t[j] = self.t[a] + scale * (self.R[a] @ (-R.T @ tvec)).ravel()
         self.posed[a] = self.posed[j] = True
         inl = mask.ravel() > 0
         X_ = self._triangulate_pairs(np.full(inl.sum(), a), pa[inl], j, pb[inl])
