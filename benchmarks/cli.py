@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 import os
+import signal
 
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM as SIGINT: files are written atomically, runs resume
+
+
+signal.signal(signal.SIGTERM, _terminate)  # first, before the slow imports below
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # small dense systems: single-threaded BLAS is faster
 
@@ -51,8 +58,22 @@ def cmd_simulate(args) -> None:
     if args.seed is not None:
         data["seed"] = args.seed
     if args.faults:
-        data["faults"] = load_toml(args.faults)
-    config = SimulationConfig.from_dict(data)
+        from .faults import FaultConfig
+
+        faults = load_toml(args.faults)
+        try:
+            FaultConfig.from_dict(faults)
+        except InputError as exc:
+            raise InputError(f"{args.faults}: {exc}") from None
+        data["faults"] = faults
+    try:
+        config = SimulationConfig.from_dict(data)
+        if args.config and not args.trajectory and not args.dataset:
+            from .simulate import route_path
+
+            route_path(config.route)  # a bad route is an error of the config file
+    except InputError as exc:
+        raise InputError(f"{args.config or 'config'}: {exc}") from None
     if args.dataset:
         if args.trajectory:
             raise InputError("--dataset and --trajectory cannot be combined")
@@ -248,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gpsfusion: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("gpsfusion: interrupted", file=sys.stderr)
+        print("gpsfusion: interrupted; completed runs are kept, run the same command again to resume",
+              file=sys.stderr)
         return 130
     return 0
 

@@ -1,0 +1,165 @@
+"""Bad files: every loader and config gives one line naming the file and the problem, exit 2,
+no traceback. Property-based: random bytes never raise anything but InputError."""
+
+import shutil
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from benchmarks.cli import main
+from benchmarks.errors import InputError
+from benchmarks.scenario import read_gps_csv, read_scenario, write_scenario
+from benchmarks.simulate import SimulationConfig, simulate
+from benchmarks.trajectory import read_kitti_poses, read_tum
+
+JUNK = bytes(range(256)) * 4
+TUM_CORPUS = {
+    "empty": b"", "binary": JUNK, "truncated": b"0 1 2 3 0 0 0 1\n0.1 1 2", "wrong_columns": b"0 1 2 3\n",
+    "text": b"t x y z qx qy qz qw\nzero one two three 0 0 0 1\n", "nan": b"0 nan 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n",
+    "huge": b"0 1e300 0 0 0 0 0 1\n0.1 2e300 0 0 0 0 0 1\n", "not_unit_quaternion": b"0 0 0 0 1 1 1 1\n1 1 0 0 1 1 1 1\n",
+    "time_backwards": b"1 0 0 0 0 0 0 1\n0 1 0 0 0 0 0 1\n",
+}
+GPS_CORPUS = {
+    "empty": b"", "binary": JUNK, "header_only": b"t,lat,lon,alt\n", "wrong_columns": b"time,x,y\n0,1,2\n",
+    "radians_or_metres": b"t,lat,lon,alt\n0,4500.1,300.2,0\n1,4500.2,300.3,0\n",
+    "text_values": b"t,lat,lon,alt\n0,north,east,0\n", "huge_altitude": b"t,lat,lon,alt\n0,45,3,1e12\n",
+    "infinite": b"t,lat,lon,alt\n0,inf,3,0\n",
+}
+CONFIG_CORPUS = {
+    "not_toml": b"[camera\nfx = 1", "binary": JUNK, "unknown_key": b"speed_of_light = 3\n",
+    "wrong_type": b"[camera]\nfx = 'wide'\n", "bad_route": b"route = [['zigzag', 3]]\n",
+    "bad_tuple": b"[scene]\nsetback = [1]\n", "nan": b"[camera]\nfx = nan\n",
+}
+FAULTS_CORPUS = {"unknown_table": b"[sky]\nx = 1\n", "bad_dropout": b"[gps]\ndropouts = [[1]]\n",
+                 "negative": b"[gps]\nnan_fixes = -3\n", "negative_duration": b"[gps]\ndropouts = [[10, -5]]\n"}
+KITTI_CORPUS = {"empty": b"", "binary": JUNK, "eleven": b"1 0 0 0 0 1 0 0 0 0 1\n", "text": b"a b c\n"}
+
+
+def one_line_error(capsys, argv, name) -> str:
+    assert main(argv) == 2, argv
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert "Traceback" not in err[0] and name in err[0], err[0]
+    return err[0]
+
+
+@pytest.mark.parametrize("case", sorted(TUM_CORPUS))
+def test_trajectory_files(tmp_path, capsys, case):
+    path = tmp_path / f"{case}.tum"
+    path.write_bytes(TUM_CORPUS[case])
+    one_line_error(capsys, ["simulate", "--trajectory", str(path), "--out", str(tmp_path / "o")], path.name)
+
+
+@pytest.mark.parametrize("case", sorted(KITTI_CORPUS))
+def test_kitti_files(tmp_path, capsys, case):
+    path = tmp_path / f"{case}.txt"
+    path.write_bytes(KITTI_CORPUS[case])
+    one_line_error(capsys, ["simulate", "--trajectory", str(path), "--trajectory-format", "kitti",
+                            "--out", str(tmp_path / "o")], path.name)
+
+
+@pytest.mark.parametrize("case", sorted(GPS_CORPUS))
+def test_latlon_tracks(tmp_path, capsys, case):
+    path = tmp_path / f"{case}.csv"
+    path.write_bytes(GPS_CORPUS[case])
+    one_line_error(capsys, ["simulate", "--trajectory", str(path), "--trajectory-format", "latlon",
+                            "--out", str(tmp_path / "o")], path.name)
+
+
+@pytest.mark.parametrize("case", sorted(CONFIG_CORPUS))
+def test_simulation_configs(tmp_path, capsys, case):
+    path = tmp_path / f"{case}.toml"
+    path.write_bytes(CONFIG_CORPUS[case])
+    one_line_error(capsys, ["simulate", "--config", str(path), "--out", str(tmp_path / "o")], path.name)
+
+
+@pytest.mark.parametrize("case", sorted(FAULTS_CORPUS))
+def test_fault_configs(tmp_path, capsys, case):
+    path = tmp_path / f"{case}.toml"
+    path.write_bytes(FAULTS_CORPUS[case])
+    one_line_error(capsys, ["simulate", "--faults", str(path), "--out", str(tmp_path / "o")], path.name)
+
+
+@pytest.fixture(scope="module")
+def scenario_dir(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("good")
+    write_scenario(directory, simulate(SimulationConfig.from_dict(
+        {"route": [["straight", 40]], "scene": {"vehicles": 0}})))
+    return directory
+
+
+SCENARIO_CORPUS = {
+    "scenario.json": [b"", JUNK, b"{\"camera\": {}}", b"[1, 2]"],
+    "measurements.npz": [b"", JUNK, b"PK\x03\x04truncated"],
+    "gps.csv": [b"", b"t,lat\n0,1\n", JUNK],
+    "groundtruth.tum": [b"", b"0 1 2\n", JUNK],
+}
+
+
+@pytest.mark.parametrize("name, n", [(k, i) for k, v in SCENARIO_CORPUS.items() for i in range(len(v))])
+def test_scenario_directory_files(scenario_dir, tmp_path, capsys, name, n):
+    broken = tmp_path / "broken"
+    shutil.copytree(scenario_dir, broken)
+    (broken / name).write_bytes(SCENARIO_CORPUS[name][n])
+    one_line_error(capsys, ["run", "--scenario", str(broken), "--method", "gps", "--out", str(tmp_path / "o")], name)
+
+
+def test_missing_scenario_and_bad_k(scenario_dir, tmp_path, capsys):
+    one_line_error(capsys, ["run", "--scenario", str(tmp_path / "nope"), "--method", "eba", "--out", str(tmp_path / "o")],
+                   "nope")
+    one_line_error(capsys, ["run", "--scenario", str(scenario_dir), "--method", "eba", "--k", "1",
+                            "--out", str(tmp_path / "o")], "--k")
+
+
+def test_gps_log_outside_the_drive(scenario_dir, tmp_path, capsys):
+    moved = tmp_path / "moved"
+    shutil.copytree(scenario_dir, moved)
+    text = (moved / "gps.csv").read_text().splitlines()
+    shifted = [text[0]] + [",".join([str(float(r.split(",")[0]) + 1e5)] + r.split(",")[1:]) for r in text[1:]]
+    (moved / "gps.csv").write_text("\n".join(shifted) + "\n")
+    one_line_error(capsys, ["run", "--scenario", str(moved), "--method", "eba", "--out", str(tmp_path / "o")],
+                   "no fix inside")
+
+
+def test_corpus_size():
+    n = (len(TUM_CORPUS) + len(GPS_CORPUS) + len(CONFIG_CORPUS) + len(FAULTS_CORPUS) + len(KITTI_CORPUS)
+         + sum(len(v) for v in SCENARIO_CORPUS.values()) + 3)
+    print(f"bad inputs tried: {n}")
+    assert n >= 40
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(max_size=400) | st.text(alphabet="0123456789 .,-e+\nnaif", max_size=400).map(str.encode))
+def test_loaders_only_raise_input_errors(tmp_path, data):
+    path = tmp_path / "f"
+    path.write_bytes(data)
+    for loader in (read_tum, read_kitti_poses, read_gps_csv):
+        try:
+            loader(path)
+        except InputError:
+            pass
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_interrupted_run_leaves_a_consistent_resumable_directory(scenario_dir, tmp_path, sig):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "benchmarks.cli", "run", "--scenario", str(scenario_dir), "--method", "eba",
+           "--out", str(out)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    proc.send_signal(getattr(signal, sig))
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:  # finished before the signal: nothing to check but completeness
+        assert (out / "summary.json").exists()
+        return
+    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
+    assert not (out / "summary.json").exists() and not list(out.glob("*.tmp*")) if out.exists() else True
+    assert subprocess.run(cmd, capture_output=True).returncode == 0  # and it resumes
+    assert (out / "summary.json").exists()
