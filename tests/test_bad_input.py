@@ -153,7 +153,10 @@ def test_interrupted_run_leaves_a_consistent_resumable_directory(scenario_dir, t
     cmd = [sys.executable, "-m", "benchmarks.cli", "run", "--scenario", str(scenario_dir), "--method", "eba",
            "--out", str(out)]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)
+    deadline = time.time() + 120
+    while not out.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)  # the run has started once its directory exists
+    time.sleep(0.5)
     proc.send_signal(getattr(signal, sig))
     _, err = proc.communicate(timeout=60)
     if proc.returncode == 0:  # finished before the signal: nothing to check but completeness
