@@ -31,7 +31,7 @@ def top_view(path: Path, tracks: dict[str, np.ndarray], title: str = "", window:
     if window is not None:
         ax.set_xlim(window[0], window[1])
         ax.set_ylim(window[2], window[3])
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box" if window is not None else "datalim")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title(title)
