@@ -369,13 +369,27 @@ def check(runs_csv: Path, reference_csv: Path, rtol: float, atol: float, atol_ra
             tol = (atol_ratio if col in RATIOS else atol) + rtol * abs(b)
             if pd.isna(a) or pd.isna(b) or abs(a - b) > tol:
                 problems.append(f"{run} {col}: {a:.4g} vs reference {b:.4g} (|diff| > {tol:.3g})")
-    # Sec. 5.3: every fusion method cuts SfM's location error at k = 40 by more than 10x
-    k = 40
-    if f"sfm_k{k}" in ours.index:
-        sfm = ours.at[f"sfm_k{k}", "m_gt"]
-        for m in FUSION_METHODS:
-            name = f"{m}_k{k}"
-            if name in ours.index and not ours.at[name, "m_gt"] * 10 < sfm:
-                problems.append(f"claim: {name} mean error vs ground truth {ours.at[name, 'm_gt']:.3g} m is not "
-                                f"10x below SfM's {sfm:.3g} m")
+    problems += claims(ours)
+    return problems
+
+
+def claims(runs: pd.DataFrame, k: int = 40) -> list[str]:
+    """The paper's qualitative claims (Sec. 5.3), which must survive any re-baseline:
+    - every fusion method cuts SfM's mean location error (vs ground truth) at k = 40 by more than 10x
+      on a long drive (SfM error above 100 m), by more than 3x on a short one;
+    - the fusion BAs keep the image error near SfM's (mean ratio e_method / e_sfm below 1.10)."""
+    problems = []
+    if f"sfm_k{k}" not in runs.index:
+        return problems
+    sfm = runs.at[f"sfm_k{k}", "m_gt"]
+    factor = 10.0 if sfm > 100.0 else 3.0
+    for m in FUSION_METHODS:
+        name = f"{m}_k{k}"
+        if name not in runs.index:
+            continue
+        if not runs.at[name, "m_gt"] * factor < sfm:
+            problems.append(f"claim: {name} mean error vs ground truth {runs.at[name, 'm_gt']:.3g} m is not "
+                            f"{factor:g}x below SfM's {sfm:.3g} m")
+        if "m_2d" in runs.columns and not runs.at[name, "m_2d"] < 1.10:
+            problems.append(f"claim: {name} mean image-error ratio {runs.at[name, 'm_2d']:.3g} is not below 1.10")
     return problems

@@ -101,3 +101,14 @@ def test_dask_local_cluster(tiny, tmp_path):
     t1 = pd.read_csv(tmp_path / "table1.csv")
     assert list(t1.method) == ["sfm", "gps", "eba"] and np.isfinite(t1.m_gt).all()
     assert "table1.csv" in written
+
+
+def test_paper_claims_are_checked():
+    from benchmarks.reproduce import claims
+
+    runs = pd.DataFrame({"run": ["sfm_k40", "uba_k40", "eba_k40"], "m_gt": [300.0, 5.0, 40.0],
+                         "m_2d": [np.nan, 1.04, 1.2]}).set_index("run")
+    problems = claims(runs)
+    assert len(problems) == 2 and all(p.startswith("claim: eba_k40") for p in problems)
+    runs.loc["eba_k40"] = [5.0, 1.04]
+    assert claims(runs) == []
