@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,7 +31,18 @@ from .trajectory import Trajectory, from_positions, read_kitti_poses
 
 log = logging.getLogger(__name__)
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+def _shared_data() -> Path:
+    """The workplace's read-only data: $GPSFUSION_SHARED_DATA, else ../shared/data beside the checkout,
+    else /work/shared/data."""
+    candidates = [os.environ.get("GPSFUSION_SHARED_DATA"), Path(__file__).resolve().parents[2] / "shared" / "data",
+                  "/work/shared/data"]
+    for candidate in candidates:
+        if candidate and Path(candidate).is_dir():
+            return Path(candidate)
+    return Path(candidates[1])
+
+
+SHARED_DATA = _shared_data()
 KITTI00_GPS_T0 = 46535.06  # GPS time of KITTI-00 frame 0 (../shared/data/README.md)
 # KITTI-00 was driven in Karlsruhe; its GPS file is in local metres with no published origin, so a
 # nominal one is used to write lat / lon (the fusion converts back to the same local frame).
