@@ -10,7 +10,7 @@ def _terminate(signum, frame):
     raise KeyboardInterrupt  # SIGTERM as SIGINT: files are written atomically, runs resume
 
 
-signal.signal(signal.SIGTERM, _terminate)  # first, before the slow imports below
+signal.signal(signal.SIGTERM, _terminate)  # first, before the slow imports below (then: runner's)
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # small dense systems: single-threaded BLAS is faster
 
@@ -256,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .runner import install_signal_handlers
+
+    install_signal_handlers()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,

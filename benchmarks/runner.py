@@ -117,6 +117,28 @@ def location_stats(err: np.ndarray) -> dict:
     return {"mean": float(err.mean()), "std": float(err.std()), "max": float(err.max()), "n": int(len(err))}
 
 
+class _Interrupt:
+    """SIGINT / SIGTERM during a run stop it between two keyframes (never inside compiled code or a
+    file write); a second signal, or one outside a run, interrupts at once."""
+
+    in_run = False
+    requested = False
+
+    @classmethod
+    def handler(cls, signum, frame) -> None:
+        if cls.in_run and not cls.requested:
+            cls.requested = True
+            return
+        raise KeyboardInterrupt
+
+
+def install_signal_handlers() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, _Interrupt.handler)
+    signal.signal(signal.SIGTERM, _Interrupt.handler)
+
+
 def run(spec: RunSpec, scenario: Scenario, out: Path, progress=None) -> dict:
     """Run ``spec`` on ``scenario`` and write OUT/{trajectory.tum, trajectory.kitti, keyframes.csv,
     summary.json}; returns the summary."""
@@ -126,10 +148,16 @@ def run(spec: RunSpec, scenario: Scenario, out: Path, progress=None) -> dict:
     estimator = make_estimator(spec, scenario)
     reports = []
     t0 = time.perf_counter()
-    for kf in keyframes(scenario, gps):
-        reports.append(estimator.add_keyframe(kf))
-        if progress is not None:
-            progress(kf.index + 1)
+    _Interrupt.in_run, _Interrupt.requested = True, False
+    try:
+        for kf in keyframes(scenario, gps):
+            reports.append(estimator.add_keyframe(kf))
+            if progress is not None:
+                progress(kf.index + 1)
+            if _Interrupt.requested:
+                raise KeyboardInterrupt
+    finally:
+        _Interrupt.in_run = False
     wall = time.perf_counter() - t0
     positions = estimator.positions()
     if not np.all(np.isfinite(positions)):  # never written: a bug, reported as such
