@@ -36,7 +36,7 @@ class ISAM2Estimator:
     name = "isam2"
 
     def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
-                 gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 0.5, relinearize_skip: int = 10):
+                 gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 1.0, relinearize_skip: int = 50):
         self.front = FusionPipeline(calibration, None, config, seed, name="isam2-front")
         self.calibration = calibration.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
