@@ -25,22 +25,9 @@ import numpy as np  # noqa: E402
 from fusion import FusionError  # noqa: E402
 
 from .errors import InputError  # noqa: E402
+from .tomlfile import load_toml  # noqa: E402
 
 log = logging.getLogger("gpsfusion")
-
-
-def load_toml(path: Path) -> dict:
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such config file")
-    try:
-        return tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not valid TOML ({exc})") from None
 
 
 # --- simulate --------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
+import pandas as pd
 from pyproj import Transformer
 from scipy.spatial.transform import Rotation
 
@@ -167,3 +168,31 @@ def comma2k19_scenario(config: SimulationConfig | None = None) -> Scenario:
     inside = (fixes["t"] >= trajectory.t[0]) & (fixes["t"] <= trajectory.t[-1])
     xyz = origin.to_local(fixes["lat"][inside], fixes["lon"][inside], fixes["alt"][inside])
     return simulate(config, trajectory=trajectory, gps_fixes=(fixes["t"][inside], xyz))
+
+
+def kitti06_images_scenario(seed: int = 2011, root: Path | None = None, config=None,
+                            progress=None) -> tuple[Scenario, float]:
+    """The 51 real KITTI-06 images through the image front end (``fusion.frontend``), with their
+    ground truth and a 1 Hz GPS simulated from it by the low-cost model; also returns the front
+    end's images per second."""
+    from fusion.frontend import FrontEndConfig
+
+    from .user_input import frame_times, image_scenario, open_frames, read_calibration
+
+    root = Path(root) if root is not None else SHARED_DATA / "kitti06_images"
+    frames = open_frames(root / "image_l")
+    calibration = read_calibration(root / "calib.txt")
+    gt = read_kitti_poses(root / "poses.txt")
+    if len(gt.t) < frames.count:
+        raise InputError(f"{root / 'poses.txt'}: {len(gt.t)} poses for {frames.count} images")
+    gt = Trajectory(gt.t[:frames.count], gt.positions[:frames.count], gt.rotations[:frames.count])
+    rng = np.random.default_rng(seed)
+    t_gps = np.arange(0.0, gt.t[-1] + 1e-9, 1.0)
+    xyz = gt.position_at(t_gps) + GPSModel().errors(t_gps, rng)
+    xyz[:, 2] = 0.0  # a 2D GPS
+    lat, lon, alt = KITTI00_ORIGIN.to_geodetic(xyz)
+    gps = pd.DataFrame({"t": t_gps, "lat": lat, "lon": lon, "alt": alt})
+    times = frame_times(frames.count, 10.0, 0.0, None, gps)
+    scenario, fps = image_scenario(frames, calibration, gps, times, config or FrontEndConfig(), seed=seed,
+                                   progress=progress, groundtruth=gt, origin=KITTI00_ORIGIN)
+    return replace(scenario, config={**scenario.config, "gps": "low-cost model on top of ground truth, 1 Hz"}), fps

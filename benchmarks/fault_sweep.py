@@ -20,10 +20,10 @@ from pathlib import Path  # noqa: E402
 
 import pandas as pd  # noqa: E402
 
-from .cli import load_toml  # noqa: E402
 from .reproduce import CONFIGS, ReproduceConfig, plan, run_all, write_csv  # noqa: E402
 from .scenario import write_scenario  # noqa: E402
 from .simulate import SimulationConfig, simulate  # noqa: E402
+from .tomlfile import load_toml  # noqa: E402
 
 QUICK = load_toml(CONFIGS / "quick.toml")
 FAULTS = {

@@ -269,7 +269,7 @@ def report_md(out: Path, produced: dict[str, pd.DataFrame], config: ReproduceCon
 def reproduce(out: Path, config: ReproduceConfig, scenario_dir: Path | None, quick: bool, jobs: int,
               dask_scheduler: str | None, report=print) -> list[str]:
     """Everything; returns the list of files written."""
-    from .cli import load_toml
+    from .tomlfile import load_toml
     from .scenario import read_scenario, write_scenario
     from .simulate import SimulationConfig, simulate
     from .summary import scenario_summary

@@ -169,7 +169,8 @@ def run(spec: RunSpec, scenario: Scenario, out: Path, progress=None) -> dict:
     else:
         body = Rotation.from_matrix(rotations @ R_BODY_CAMERA.T)
     trajectory = Trajectory(times, positions, body)
-    truth = scenario.keyframe_groundtruth().positions
+    truth = scenario.keyframe_groundtruth()
+    truth = np.full_like(positions, np.nan) if truth is None else truth.positions
     err_gps = np.linalg.norm(positions - gps, axis=1)
     err_gt = np.linalg.norm(positions - truth, axis=1)
 

@@ -4,7 +4,8 @@
                        {"lat", "lon", "alt"} of the local ENU frame, seed, the full generating config
     groundtruth.tum    body poses (x forward, y left, z up) in the local ENU frame, TUM format
                        "t tx ty tz qx qy qz qw"; 10 Hz for simulated drives. The camera looks forward
-                       (its optical frame is ``trajectory.R_BODY_CAMERA`` in the body).
+                       (its optical frame is ``trajectory.R_BODY_CAMERA`` in the body). Absent for
+                       a user's own sequence (no ground truth: errors against GPS only).
     gps.csv            header t,lat,lon,alt (WGS84 degrees, metres; more columns allowed), one row per fix
     measurements.npz   what the camera gives, and all the SfM may read:
                          keyframe_time (n,) float64 s, keyframe_frame (n,) int64 image index,
@@ -104,15 +105,17 @@ class Scenario:
     config: dict
     seed: int | None
     measurements: Measurements
-    groundtruth: Trajectory
+    groundtruth: Trajectory | None  # None for a user's own sequence
     gps_t: np.ndarray
     gps_lat: np.ndarray
     gps_lon: np.ndarray
     gps_alt: np.ndarray
     truth: Truth | None = None
 
-    def keyframe_groundtruth(self) -> Trajectory:
+    def keyframe_groundtruth(self) -> Trajectory | None:
         """Ground-truth poses at the keyframe times: exact when simulated, else interpolated."""
+        if self.groundtruth is None:
+            return None
         if self.truth is not None:
             return self.truth.keyframe_trajectory(self.measurements.keyframe_time)
         return self.groundtruth.at(self.measurements.keyframe_time)
@@ -149,7 +152,8 @@ def write_scenario(directory: Path, scenario: Scenario) -> None:
         "config": scenario.config,
     }
     (directory / "scenario.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-    write_tum(directory / "groundtruth.tum", scenario.groundtruth)
+    if scenario.groundtruth is not None:
+        write_tum(directory / "groundtruth.tum", scenario.groundtruth)
     gps = pd.DataFrame({"t": scenario.gps_t, "lat": scenario.gps_lat, "lon": scenario.gps_lon, "alt": scenario.gps_alt})
     gps.to_csv(directory / "gps.csv", index=False, float_format="%.10f")
     save_npz(directory / "measurements.npz", keyframe_time=m.keyframe_time, keyframe_frame=m.keyframe_frame,
@@ -161,9 +165,9 @@ def write_scenario(directory: Path, scenario: Scenario) -> None:
 
 
 # --- reading ---------------------------------------------------------------------------------------
-def read_gps_csv(path: Path) -> pd.DataFrame:
-    """t, lat, lon, alt columns (more allowed). Rows with NaN are kept (the fusion side drops and
-    counts them); wrong columns, units or types are errors."""
+def read_gps_csv(path: Path, require_alt: bool = True) -> pd.DataFrame:
+    """t, lat, lon, alt columns (more allowed; alt may be absent when not ``require_alt``: 0 m). Rows
+    with NaN are kept (the fusion side drops and counts them); wrong columns, units or types are errors."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
@@ -173,6 +177,8 @@ def read_gps_csv(path: Path) -> pd.DataFrame:
         raise InputError(f"{path}: not a text CSV file") from None
     except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
         raise InputError(f"{path}: not a CSV with header t,lat,lon,alt ({str(exc).splitlines()[0]})") from None
+    if not require_alt and "alt" not in frame.columns:
+        frame["alt"] = 0.0
     missing = [c for c in ("t", "lat", "lon", "alt") if c not in frame.columns]
     if missing:
         raise InputError(f"{path}: missing column(s) {missing}; expected header t,lat,lon,alt")
@@ -216,7 +222,8 @@ def read_scenario(directory: Path) -> Scenario:
     gps = read_gps_csv(directory / "gps.csv")
     return Scenario(
         camera=camera, frame_rate=frame_rate, origin=origin, config=meta.get("config", {}), seed=meta.get("seed"),
-        measurements=measurements, groundtruth=read_tum(directory / "groundtruth.tum"),
+        measurements=measurements,
+        groundtruth=read_tum(directory / "groundtruth.tum") if (directory / "groundtruth.tum").exists() else None,
         gps_t=gps["t"].to_numpy(), gps_lat=gps["lat"].to_numpy(), gps_lon=gps["lon"].to_numpy(),
         gps_alt=gps["alt"].to_numpy(), truth=truth,
     )

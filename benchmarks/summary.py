@@ -10,6 +10,8 @@ from .scenario import Scenario
 def gps_errors(scenario: Scenario) -> np.ndarray:
     """Horizontal distance (m) between each GPS fix inside the drive and the ground truth."""
     gt = scenario.groundtruth
+    if gt is None:
+        return np.zeros(0)
     t = scenario.gps_t
     ok = np.isfinite(t) & (t >= gt.t[0]) & (t <= gt.t[-1]) & np.isfinite(scenario.gps_lat)
     xyz = scenario.origin.to_local(scenario.gps_lat[ok], scenario.gps_lon[ok], scenario.gps_alt[ok])

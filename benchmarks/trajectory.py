@@ -8,6 +8,7 @@ z forward, as GTSAM / OpenCV / KITTI) is ``R_BODY_CAMERA`` in the body.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,6 +16,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import InputError
+
+log = logging.getLogger(__name__)
 
 # columns of the camera optical frame (x right, y down, z forward) in the body frame (x fwd, y left, z up)
 R_BODY_CAMERA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -96,14 +99,20 @@ def read_kitti_poses(path: Path, rate: float = 10.0) -> Trajectory:
 
 
 def level(trajectory: Trajectory) -> Trajectory:
-    """Rotate the world so that the plane fitted to the positions is horizontal (z up kept up)."""
+    """Rotate the world so that the plane fitted to the positions is horizontal (z up kept up). A
+    nearly straight drive defines no plane (its roll about the line is free): then only its
+    direction is made horizontal, and the first camera's roll is kept."""
     p = trajectory.positions - trajectory.positions.mean(axis=0)
-    if len(p) < 3 or np.linalg.matrix_rank(p, tol=1e-3) < 2:
+    if len(p) < 3 or np.linalg.matrix_rank(p, tol=1e-3) < 1:
         return trajectory
-    normal = np.linalg.svd(p, full_matrices=False)[2][2]
-    if normal[2] < 0:
-        normal = -normal
-    tilt = Rotation.align_vectors([[0.0, 0.0, 1.0]], [normal])[0]
+    _, s, axes = np.linalg.svd(p, full_matrices=False)
+    if s[1] < 0.05 * s[0]:
+        log.info("nearly straight trajectory: levelled along its direction only")
+        direction = axes[0]
+        tilt = Rotation.align_vectors([[direction[0], direction[1], 0.0]], [direction])[0]
+    else:
+        normal = axes[2] if axes[2][2] >= 0 else -axes[2]
+        tilt = Rotation.align_vectors([[0.0, 0.0, 1.0]], [normal])[0]
     positions = tilt.apply(trajectory.positions - trajectory.positions[0])
     return Trajectory(trajectory.t, positions, tilt * trajectory.rotations)
 
