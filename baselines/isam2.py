@@ -10,12 +10,14 @@ registration in the GPS frame (Sec. 5.1) the map so far becomes iSAM2's first up
 every keyframe adds its projection factors (Huber-robust, 1 px) and a ``GPSFactor``. iSAM2's current
 estimate of the recent keyframes and points is written back to the front end, so that tracking
 continues in the GPS-corrected frame. If an update still fails, iSAM2 is rebuilt from all earlier
-factors at the front end's values, without that keyframe's new points (logged; status "recovered").
+factors at the front end's values, without that keyframe's new points and without the point the
+exception names (logged; status "recovered").
 """
 
 from __future__ import annotations
 
 import logging
+import re
 import time
 
 import gtsam
@@ -29,6 +31,7 @@ log = logging.getLogger(__name__)
 
 MIN_ANGLE_DEG = 2.0  # points enter the graph with three views and this triangulation angle at least
 POINT_ANCHOR_SIGMA = 100.0  # m: a prior on each point at its triangulation, too weak to bias it
+MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fails
 GPS_SIGMA = 3.35  # m per axis: the GPS model's stationary error (sqrt(3.2^2 + 1.0^2), benchmarks.gps_model)
 
 
@@ -152,8 +155,9 @@ class ISAM2Estimator:
         return out
 
     def _commit(self, graph, values) -> bool:
-        """iSAM2 update; on failure, iSAM2 is rebuilt from all earlier factors plus this batch's
-        pose factors (its new points are left out) at the front end's current values."""
+        """iSAM2 update; on failure, iSAM2 is rebuilt from all earlier factors plus this batch's pose
+        factors at the front end's current values, without this keyframe's new points nor any point
+        the failure names (repeated while iSAM2 names another one)."""
         t0 = time.perf_counter()
         new_points = {int(gtsam.Symbol(k).index()) for k in values.keys() if gtsam.Symbol(k).chr() == ord("l")}
         try:
@@ -165,17 +169,33 @@ class ISAM2Estimator:
         except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
             log.warning("iSAM2 update failed (%s): rebuilt without this keyframe's new points",
                         " ".join(str(exc).split())[:80])
-            self.in_graph_points -= new_points
-            for i in range(graph.size()):
-                factor = graph.at(i)
-                if not any(gtsam.Symbol(k).chr() == ord("l") and int(gtsam.Symbol(k).index()) in new_points
-                           for k in factor.keys()):
-                    self.all_factors.add(factor)
-            self.isam = gtsam.ISAM2(self.params)
-            self.isam.update(self.all_factors, self._map_values())
+            self.all_factors.push_back(graph)
+            self._rebuild(new_points | _named_points(exc))
             ok = False
         self.update_seconds.append(time.perf_counter() - t0)
         return ok
+
+    def _rebuild(self, drop: set[int]) -> None:
+        for _ in range(MAX_REBUILDS):
+            self.in_graph_points -= drop
+            kept = gtsam.NonlinearFactorGraph()
+            for i in range(self.all_factors.size()):
+                factor = self.all_factors.at(i)
+                if not any(gtsam.Symbol(k).chr() == ord("l") and int(gtsam.Symbol(k).index()) in drop
+                           for k in factor.keys()):
+                    kept.add(factor)
+            self.all_factors = kept
+            try:
+                self.isam = gtsam.ISAM2(self.params)
+                self.isam.update(self.all_factors, self._map_values())
+                return
+            except RuntimeError as exc:
+                named = _named_points(exc) - drop
+                if not named:
+                    raise RuntimeError(f"iSAM2 cannot be rebuilt: {' '.join(str(exc).split())[:120]}") from None
+                log.warning("iSAM2 rebuild failed near point(s) %s: dropped", sorted(named))
+                drop = named
+        raise RuntimeError(f"iSAM2 cannot be rebuilt after dropping points {MAX_REBUILDS} times")
 
     def _map_values(self) -> gtsam.Values:
         sfm = self.front.sfm
@@ -212,3 +232,8 @@ class ISAM2Estimator:
             if estimate.exists(X(k)):
                 pose = estimate.atPose3(X(k))
                 sfm.R[k], sfm.t[k] = pose.rotation().matrix(), pose.translation()
+
+
+def _named_points(exc: Exception) -> set[int]:
+    """The point(s) an IndeterminantLinearSystemException names ("... (Symbol: l16902)")."""
+    return {int(i) for i in re.findall(r"Symbol: l(\d+)", str(exc))}

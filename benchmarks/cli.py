@@ -67,6 +67,7 @@ def cmd_simulate(args) -> None:
         scenario = {
             "kitti00": lambda: datasets.kitti00_scenario(low_cost_gps=False),
             "kitti00-lowcost": lambda: datasets.kitti00_scenario(low_cost_gps=True, seed=config.seed),
+            "kitti06-images": lambda: datasets.kitti06_images_scenario(seed=config.seed)[0],
             "comma2k19": lambda: datasets.comma2k19_scenario(config),
         }[args.dataset]()
     else:
@@ -111,13 +112,53 @@ def cmd_run(args) -> None:
     from .runner import RunSpec, run
     from .scenario import read_scenario
 
-    scenario = read_scenario(args.scenario)
-    spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed)
     if args.k < 2:
         raise InputError(f"--k must be at least 2, got {args.k}")
+    spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed)
+    if args.images is not None:
+        scenario, fps = _image_scenario(args)
+    else:
+        if args.calib or args.gps:
+            raise InputError("--calib and --gps go with --images (a scenario directory has its own)")
+        scenario = read_scenario(args.scenario)
     with _progress("keyframes", scenario.measurements.n_keyframes) as progress:
         summary = run(spec, scenario, args.out, progress)
     print(format_run_summary(summary, args.out))
+    if args.images is not None:
+        import pandas as pd
+
+        from .plots import top_view
+        from .user_input import write_latlon
+
+        rows = pd.read_csv(args.out / "keyframes.csv")
+        xyz = rows[["x", "y", "z"]].to_numpy()
+        write_latlon(args.out / "trajectory_latlon.csv", rows["t"].to_numpy(), xyz, scenario.origin)
+        top_view(args.out / "topview.png", {args.method: xyz, "gps": scenario.gps_local()},
+                 title=f"{args.method}: fused trajectory and GPS", markers=True)
+        print(f"  also trajectory_latlon.csv, topview.png and the scenario in {args.out}/scenario/ "
+              f"(front end {fps:.1f} images/s)")
+
+
+def _image_scenario(args):
+    """A user's frames, calibration and GPS log as a scenario (written to OUT/scenario/)."""
+    from .scenario import write_scenario
+    from .user_input import frame_times, image_scenario, open_frames, read_calibration, read_gps_log
+
+    if args.calib is None or args.gps is None:
+        raise InputError("--images needs --calib FILE and --gps FILE")
+    frames = open_frames(args.images)
+    calibration = read_calibration(args.calib)
+    fmt = args.gps_format or {".gpx": "gpx", ".nmea": "nmea"}.get(args.gps.suffix.lower(), "csv")
+    gps = read_gps_log(args.gps, fmt)
+    times = frame_times(frames.count, args.fps or frames.fps, args.start_time, args.times, gps)
+    fixes = gps["t"][gps[["lat", "lon"]].notna().all(axis=1)]
+    if fixes.empty or fixes.max() < times[0] or fixes.min() > times[-1]:
+        raise InputError(f"{args.gps}: no GPS fix inside the frames' time span "
+                         f"({times[0]:.3f} to {times[-1]:.3f} s; check --start-time / --times)")
+    with _progress("images", frames.count) as progress:
+        scenario, fps = image_scenario(frames, calibration, gps, times, seed=args.seed, progress=progress)
+    write_scenario(args.out / "scenario", scenario)
+    return scenario, fps
 
 
 def format_run_summary(summary: dict, out) -> str:
@@ -203,8 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--config", type=Path, help="TOML overriding the default 'paper' scenario")
     sim.add_argument("--trajectory", type=Path, help="drive along this trajectory instead of the route")
     sim.add_argument("--trajectory-format", choices=["tum", "kitti", "latlon"], default="tum")
-    sim.add_argument("--dataset", choices=["kitti00", "kitti00-lowcost", "comma2k19"],
-                     help="real data: KITTI-00 features with their GPS (or low-cost GPS), or the comma2k19 minute")
+    sim.add_argument("--dataset", choices=["kitti00", "kitti00-lowcost", "kitti06-images", "comma2k19"],
+                     help="real data: KITTI-00 features with their GPS (or low-cost GPS), the 51 KITTI-06 "
+                          "images through the front end, or the comma2k19 minute")
     sim.add_argument("--seed", type=int)
     sim.add_argument("--faults", type=Path, help="TOML of injected faults (benchmarks/faults.py)")
     sim.add_argument("--out", type=Path, required=True)
@@ -212,8 +254,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .runner import METHODS
 
-    run = sub.add_parser("run", help="run one method over a scenario")
-    run.add_argument("--scenario", type=Path, required=True)
+    run = sub.add_parser("run", help="run one method over a scenario, or over your own images and GPS log")
+    source = run.add_mutually_exclusive_group(required=True)
+    source.add_argument("--scenario", type=Path, help="a scenario directory (gpsfusion simulate)")
+    source.add_argument("--images", type=Path, help="a directory of frames (sorted by name) or a video file")
+    run.add_argument("--calib", type=Path, help="with --images: TOML with fx, fy, cx, cy[, distortion], or KITTI calib.txt")
+    run.add_argument("--gps", type=Path, help="with --images: the GPS log")
+    run.add_argument("--gps-format", choices=["csv", "nmea", "gpx"], help="default: from the file name (csv)")
+    run.add_argument("--fps", type=float, help="frame rate of --images (default: the video's own)")
+    run.add_argument("--start-time", type=float, help="time of the first frame in the GPS log's clock "
+                     "(POSIX s for NMEA / GPX; default: the first fix)")
+    run.add_argument("--times", type=Path, help="one time per frame (s, GPS clock) instead of --fps/--start-time")
     run.add_argument("--method", choices=METHODS, required=True)
     run.add_argument("--k", type=int, default=40, help="keyframes of the fusion window (Sec. 5.1)")
     run.add_argument("--weight-scale", type=float, default=1.0, help="beta (UBA) or gamma (IBA) times this")

@@ -226,11 +226,19 @@ class FrontEnd:
         return n * np.diag(self.K)[:2] + self.K[:2, 2]
 
     def _epipolar_inliers(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Pairs consistent with one essential matrix (RANSAC). A still camera or a pure rotation
+        defines none: then pairs consistent with one homography (logged)."""
         threshold = self.config.ransac_px / self.K[0, 0]
-        E, mask = cv2.findEssentialMat(a, b, np.eye(3), cv2.RANSAC, 0.999, threshold)
-        if E is None or mask is None:
-            return np.zeros(len(a), bool)
-        return mask.ravel().astype(bool)
+        if np.median(np.linalg.norm(a - b, axis=1)) > 2 * threshold:
+            try:
+                E, mask = cv2.findEssentialMat(a, b, np.eye(3), cv2.RANSAC, 0.999, threshold)
+                if E is not None and mask is not None:
+                    return mask.ravel().astype(bool)
+            except cv2.error:
+                pass
+        log.debug("no essential matrix (still camera or pure rotation): homography check")
+        H, mask = cv2.findHomography(a, b, cv2.RANSAC, threshold)
+        return np.zeros(len(a), bool) if mask is None else mask.ravel().astype(bool)
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
