@@ -39,7 +39,8 @@ class ISAM2Estimator:
     name = "isam2"
 
     def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
-                 gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 1.0, relinearize_skip: int = 50):
+                 gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 1.0, relinearize_skip: int = 50,
+                 partial_relinearization: bool = True):
         self.front = FusionPipeline(calibration, None, config, seed, name="isam2-front")
         self.calibration = calibration.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
@@ -49,6 +50,9 @@ class ISAM2Estimator:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = relinearize_skip
+        # check relinearisation top-down from the cliques this update touched, not over every variable:
+        # the periodic relinearisation then costs what the recent change needs, not the map's size
+        params.enablePartialRelinearizationCheck = partial_relinearization
         self.params = params
         self.isam: gtsam.ISAM2 | None = None
         self.in_graph_points: set[int] = set()

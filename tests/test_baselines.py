@@ -53,3 +53,12 @@ def test_ekf_without_gps_follows_the_sfm_motion(perfect):
     drift = np.linalg.norm(np.cumsum(got - expected, axis=0), axis=1).max()
     print(f"EKF without GPS: {drift:.2f} m from the SfM's motion over {length:.0f} m")
     assert drift < 0.05 * length
+
+
+def test_isam2_recovery_reads_the_point_gtsam_names():
+    from baselines.isam2 import _named_points
+
+    message = ("Indeterminate linear system detected while working near variable\n"
+               "7782220156096233990 (Symbol: l16902).\nThrown when a linear system is ill-posed.")
+    assert _named_points(RuntimeError(message)) == {16902}
+    assert _named_points(RuntimeError("near variable 8646911284551352320 (Symbol: x0).")) == set()
