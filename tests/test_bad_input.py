@@ -13,6 +13,7 @@ from benchmarks.errors import InputError
 from benchmarks.scenario import read_gps_csv, read_scenario, write_scenario
 from benchmarks.simulate import SimulationConfig, simulate
 from benchmarks.trajectory import read_kitti_poses, read_tum
+from benchmarks.user_input import read_calibration, read_gps_log
 
 JUNK = bytes(range(256)) * 4
 TUM_CORPUS = {
@@ -35,6 +36,20 @@ CONFIG_CORPUS = {
 FAULTS_CORPUS = {"unknown_table": b"[sky]\nx = 1\n", "bad_dropout": b"[gps]\ndropouts = [[1]]\n",
                  "negative": b"[gps]\nnan_fixes = -3\n", "negative_duration": b"[gps]\ndropouts = [[10, -5]]\n"}
 KITTI_CORPUS = {"empty": b"", "binary": JUNK, "eleven": b"1 0 0 0 0 1 0 0 0 0 1\n", "text": b"a b c\n"}
+CALIBRATION_CORPUS = {
+    "empty": b"", "binary": JUNK, "missing_cy": b"fx = 700\nfy = 700\ncx = 600\n", "text_value": b"fx = 'wide'\nfy = 1\ncx = 1\ncy = 1\n",
+    "negative_f": b"fx = -700\nfy = 700\ncx = 600\ncy = 180\n", "nan": b"fx = nan\nfy = 700\ncx = 600\ncy = 180\n",
+    "distortion_3": b"fx = 700\nfy = 700\ncx = 600\ncy = 180\ndistortion = [0.1, 0, 0]\n",
+    "kitti_short": b"P0: 700 0 600\n",
+}
+USER_GPS_CORPUS = {  # (suffix, content)
+    "nmea_binary": (".nmea", JUNK), "nmea_no_date": (".nmea", b"$GPGGA,120000.00,4900.0000,N,00824.0000,E,1,08,0.9,100.0,M,47.0,M,,*5C\n"),
+    "nmea_garbage": (".nmea", b"$GPGGA,garbage*00\n$GPRMC,,,*00\n"), "gpx_binary": (".gpx", JUNK),
+    "gpx_truncated": (".gpx", b"<?xml version='1.0'?><gpx version='1.1'><trk><trkseg><trkpt lat="),
+    "gpx_no_times": (".gpx", b"<?xml version='1.0'?><gpx version='1.1' creator='t'><trk><trkseg>"
+                             b"<trkpt lat='49' lon='8.4'></trkpt></trkseg></trk></gpx>"),
+    "csv_units": (".csv", b"t,lat,lon\n0,4900.1,840.2\n"),
+}
 
 
 def one_line_error(capsys, argv, name) -> str:
@@ -83,6 +98,59 @@ def test_fault_configs(tmp_path, capsys, case):
 
 
 @pytest.fixture(scope="module")
+def frames_dir(tmp_path_factory):
+    import cv2
+
+    directory = tmp_path_factory.mktemp("frames")
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(directory / f"{i:06d}.png"), rng.integers(0, 255, (48, 64), dtype=np.uint8))
+    return directory
+
+
+def _images_argv(frames, calib, gps, out, *extra):
+    return ["run", "--images", str(frames), "--calib", str(calib), "--gps", str(gps), "--fps", "10",
+            "--start-time", "0", "--method", "eba", "--out", str(out), *extra]
+
+
+@pytest.fixture(scope="module")
+def good_calib_and_gps(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("user")
+    (directory / "cam.toml").write_text("fx = 50\nfy = 50\ncx = 32\ncy = 24\n")
+    (directory / "gps.csv").write_text("t,lat,lon\n0,49.0,8.4\n1,49.0001,8.4\n")
+    return directory / "cam.toml", directory / "gps.csv"
+
+
+@pytest.mark.parametrize("case", sorted(CALIBRATION_CORPUS))
+def test_calibration_files(frames_dir, good_calib_and_gps, tmp_path, capsys, case):
+    path = tmp_path / f"{case}.toml"
+    path.write_bytes(CALIBRATION_CORPUS[case])
+    one_line_error(capsys, _images_argv(frames_dir, path, good_calib_and_gps[1], tmp_path / "o"), path.name)
+
+
+@pytest.mark.parametrize("case", sorted(USER_GPS_CORPUS))
+def test_user_gps_logs(frames_dir, good_calib_and_gps, tmp_path, capsys, case):
+    suffix, content = USER_GPS_CORPUS[case]
+    path = tmp_path / f"{case}{suffix}"
+    path.write_bytes(content)
+    one_line_error(capsys, _images_argv(frames_dir, good_calib_and_gps[0], path, tmp_path / "o"), path.name)
+
+
+def test_bad_frames(good_calib_and_gps, tmp_path, capsys):
+    calib, gps = good_calib_and_gps
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    one_line_error(capsys, _images_argv(empty, calib, gps, tmp_path / "o"), "empty: no images")
+    video = tmp_path / "drive.mp4"
+    video.write_bytes(JUNK)
+    one_line_error(capsys, _images_argv(video, calib, gps, tmp_path / "o"), "drive.mp4: not a readable video")
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "000000.png").write_bytes(JUNK)
+    one_line_error(capsys, _images_argv(junk, calib, gps, tmp_path / "o"), "000000.png: unreadable image")
+
+
+@pytest.fixture(scope="module")
 def scenario_dir(tmp_path_factory):
     directory = tmp_path_factory.mktemp("good")
     write_scenario(directory, simulate(SimulationConfig.from_dict(
@@ -125,17 +193,21 @@ def test_gps_log_outside_the_drive(scenario_dir, tmp_path, capsys):
 
 def test_corpus_size():
     n = (len(TUM_CORPUS) + len(GPS_CORPUS) + len(CONFIG_CORPUS) + len(FAULTS_CORPUS) + len(KITTI_CORPUS)
-         + sum(len(v) for v in SCENARIO_CORPUS.values()) + 3)
+         + sum(len(v) for v in SCENARIO_CORPUS.values()) + 3 + len(CALIBRATION_CORPUS) + len(USER_GPS_CORPUS) + 3)
     print(f"bad inputs tried: {n}")
     assert n >= 40
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(data=st.binary(max_size=400) | st.text(alphabet="0123456789 .,-e+\nnaif", max_size=400).map(str.encode))
+@given(data=st.binary(max_size=400) | st.text(alphabet="0123456789 .,-e+\nnaif", max_size=400).map(str.encode)
+       | st.text(alphabet="$GPRMCGA,*0123456789.NSEW\n", max_size=300).map(str.encode)
+       | st.text(alphabet="<>/=\"' gpxtrkseglaonime0123456789.-:TZ", max_size=300).map(str.encode))
 def test_loaders_only_raise_input_errors(tmp_path, data):
     path = tmp_path / "f"
     path.write_bytes(data)
-    for loader in (read_tum, read_kitti_poses, read_gps_csv):
+    loaders = (read_tum, read_kitti_poses, read_gps_csv, read_calibration,
+               lambda p: read_gps_log(p, "nmea"), lambda p: read_gps_log(p, "gpx"))
+    for loader in loaders:
         try:
             loader(path)
         except InputError:
