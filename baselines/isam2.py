@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import re
 import time
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -31,6 +32,7 @@ log = logging.getLogger(__name__)
 
 MIN_ANGLE_DEG = 2.0  # points enter the graph with three views and this triangulation angle at least
 POINT_ANCHOR_SIGMA = 100.0  # m: a prior on each point at its triangulation, too weak to bias it
+MOTION_PRIOR_SIGMAS = (0.1, 10.0)  # rad, m: between consecutive keyframes; negligible next to the images
 MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fails
 GPS_SIGMA = 3.35  # m per axis: the GPS model's stationary error (sqrt(3.2^2 + 1.0^2), benchmarks.gps_model)
 
@@ -41,12 +43,15 @@ class ISAM2Estimator:
     def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
                  gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 1.0, relinearize_skip: int = 50,
                  partial_relinearization: bool = True):
-        self.front = FusionPipeline(calibration, None, config, seed, name="isam2-front")
+        self.front = FusionPipeline(calibration, None, replace(config, reregister_after_restart=False), seed,
+                                    name="isam2-front")  # one frame for the whole drive
         self.calibration = calibration.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
                                                     gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))
         self.gps_noise = gtsam.noiseModel.Isotropic.Sigma(3, gps_sigma)
         self.point_anchor = gtsam.noiseModel.Isotropic.Sigma(3, POINT_ANCHOR_SIGMA)
+        self.motion_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, MOTION_PRIOR_SIGMAS[0]),
+                                                                   np.full(3, MOTION_PRIOR_SIGMAS[1])])
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = relinearize_skip
@@ -74,10 +79,12 @@ class ISAM2Estimator:
         report = front.add_keyframe(keyframe)
         j = keyframe.index
         t1 = time.perf_counter()
-        if front.registration is not None and report.status != "failed":
+        if front.registration is not None:
             if self.isam is None:
                 self._start(j)
                 report.status = "registered"
+            elif report.status == "failed":  # the held pose enters, tied by the motion prior alone
+                self._update(j, keyframe)
             else:
                 report.status = self._update(j, keyframe)
         report.stages["fusion"] = time.perf_counter() - t1
@@ -103,10 +110,10 @@ class ISAM2Estimator:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(X(j), gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j]))
         self._add_gps(graph, j)
-        # a constant-velocity prior keeps a keyframe with few points well-posed
+        # a weak motion prior (the front end's relative pose) keeps a keyframe with few or no points
+        # well-posed, e.g. while the front end re-initialises after losing the map
         graph.add(gtsam.BetweenFactorPose3(X(j - 1), X(j), gtsam.Pose3(gtsam.Rot3(sfm.R[j - 1]), sfm.t[j - 1])
-                                           .between(gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j])),
-                                           gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+                                           .between(gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j])), self.motion_prior))
         self._add_observations(graph, values, j)
         status = "fused" if keyframe.gps is not None else "no-gps"
         if not self._commit(graph, values):

@@ -76,8 +76,13 @@ class Estimator(Protocol):
 class PipelineConfig:
     k: int = 40  # keyframes of the fusion window (Sec. 5.1)
     registration_distance: float = 10.0  # m of GPS motion between t0 and t1 (Sec. 5.1)
-    gps_gate: float = 15.0  # m: a jump of the GPS - SfM offset beyond this is a GPS outlier (not fused)
+    gps_gate: float = 15.0  # m: GPS moving against the SfM motion by more than this is an outlier
+    gate_interval: float = 1.0  # s: the gate looks back this far (one fix period of a 1 Hz GPS)
+    gate_max_age: float = 10.0  # s: after a longer gap in the fused GPS, the returning GPS is believed
     gate_patience: int = 50  # keyframes: after this many rejections in a row, the GPS is believed
+    reregister_after_restart: bool = True  # a map rebuilt after a loss is registered again (Sec. 5.1)
+    divergence_distance: float = 30.0  # m: GPS and fused SfM this far apart ...
+    divergence_time: float = 10.0  # s: ... for this long: the map is broken, rebuilt and registered again
     sfm: SfMConfig = SfMConfig()
 
 
@@ -92,8 +97,10 @@ class FusionPipeline:
         self.sfm = IncrementalSfM(calibration, config.sfm, seed)
         self.gps: list[np.ndarray | None] = []
         self.registration: Similarity | None = None
-        self._offset: np.ndarray | None = None  # last accepted GPS - SfM offset (gating)
+        self._gate_history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, offset, pull), see _gate
         self._rejected = 0
+        self._segment = (0, 0)  # first keyframe and first point of the map being registered
+        self._diverged_since: float | None = None
 
     # --- Estimator ------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:
@@ -120,7 +127,7 @@ class FusionPipeline:
             report.status = "failed"
             posed = []
             if self.sfm.initialised:
-                self.sfm.restart(j)
+                self._restart(j)
         if not self.sfm.initialised and report.status != "failed":
             report.status = "init"
             self._hold_pose(j)
@@ -140,9 +147,33 @@ class FusionPipeline:
         report.seconds = time.perf_counter() - t_start
         return report
 
+    def _restart(self, j: int) -> None:
+        """The map is lost (or broken) at keyframe j: the SfM re-initialises from j + 1 on. The new
+        map has its own scale and orientation: it is registered to the GPS as the first one was
+        (Sec. 5.1), then fused; until then its keyframes are plain SfM."""
+        self.sfm.restart(j)
+        self._diverged_since = None
+        if self.config.reregister_after_restart and self.registration is not None:
+            self.registration, self._gate_history = None, []
+            self._segment = (j + 1, len(self.sfm.points))
+            log.warning("keyframe %d: the re-initialised map will be registered to the GPS again", j)
+
+    def _diverged(self, t: float, distance: float) -> bool:
+        """GPS and the fused SfM more than ``divergence_distance`` apart for ``divergence_time``
+        seconds: the SfM is broken (its scale or heading lost, e.g. after a turn in place), not the
+        GPS (a multipath excursion lasts seconds, and the gate refuses it meanwhile)."""
+        cfg = self.config
+        if distance <= cfg.divergence_distance:
+            self._diverged_since = None
+            return False
+        if self._diverged_since is None:
+            self._diverged_since = t
+        return t - self._diverged_since > cfg.divergence_time
+
     # --- registration (Sec. 5.1) ------------------------------------------------------------------
     def _try_register(self) -> None:
-        have = [i for i, g in enumerate(self.gps) if g is not None and self.sfm.posed[i]]
+        first, first_point = self._segment
+        have = [i for i, g in enumerate(self.gps) if g is not None and self.sfm.posed[i] and i >= first]
         if not have:
             return
         t0 = have[0]
@@ -158,9 +189,9 @@ class FusionPipeline:
             log.warning("registration postponed: %s", exc)
             return
         sfm = self.sfm
-        sfm.R = np.einsum("ij,njk->nik", similarity.R, sfm.R)
-        sfm.t = similarity.apply(sfm.t)
-        sfm.points = similarity.apply(sfm.points)
+        sfm.R[first:] = np.einsum("ij,njk->nik", similarity.R, sfm.R[first:])
+        sfm.t[first:] = similarity.apply(sfm.t[first:])
+        sfm.points[first_point:] = similarity.apply(sfm.points[first_point:])
         self.registration = similarity
         log.info("registered at keyframe %d (t0 = %.2f s, t1 = %.2f s): scale %.3f", len(self.gps) - 1,
                  sfm.times[t0], sfm.times[t1], similarity.scale)
@@ -169,9 +200,14 @@ class FusionPipeline:
     def _fusion_step(self, j: int, report: KeyframeReport) -> None:
         cfg = self.config
         sfm = self.sfm
-        free = np.arange(max(1, j - cfg.k + 1), j + 1)
+        free = np.arange(max(sfm.base + 1, j - cfg.k + 1), j + 1)  # within the current map
         observers = np.arange(max(0, free[0] - cfg.sfm.max_track_span), j + 1)
-        window = sfm.window(free, observers)
+        try:
+            window = sfm.window(free, observers)
+        except SfMFailure as exc:
+            log.warning("keyframe %d: fusion skipped: %s", j, exc)
+            report.status = "fusion-failed"
+            return
         n_obs = len(window.factors)
         if self.strategy is None:  # SfM alone: the window's image error, nothing optimised
             report.rms = float(np.sqrt(window.model.error(window.state) / n_obs))
@@ -185,11 +221,20 @@ class FusionPipeline:
             return
         offset = gps - x_star.t[len(free) - 1]  # c(x*), GPS minus the SfM prediction
         report.gps_distance = float(np.linalg.norm(offset))
-        if self._gate(offset):
-            report.status = "gps-outlier"
-            log.info("keyframe %d: GPS jumped %.1f m against the SfM motion (gate %.0f m): not fused",
-                     j, float(np.linalg.norm(offset - self._offset)), cfg.gps_gate)
+        keyframe_time = sfm.times[j]
+        if self._diverged(keyframe_time, report.gps_distance):
+            log.warning("keyframe %d: the GPS has been more than %.0f m from the SfM for %.0f s: map rebuilt",
+                        j, cfg.divergence_distance, cfg.divergence_time)
+            report.status = "map-reset"
+            self._restart(j)
             return
+        innovation = self._gate(keyframe_time, offset)
+        if innovation is not None:
+            report.status = "gps-outlier"
+            log.info("keyframe %d: GPS moved %.1f m against the SfM motion within %.0f s (gate %.0f m): not fused",
+                     j, innovation, cfg.gate_interval, cfg.gps_gate)
+            return
+        pull = np.zeros(3)
         fixed = frozenset(int(X(int(k))) for k in window.fixed)
         try:
             problem = FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, fixed)
@@ -204,19 +249,34 @@ class FusionPipeline:
         report.rms = float(np.sqrt(result.e_final / n_obs))
         report.status = "fused" if result.accepted else "rejected"
         if result.accepted:
+            pull = result.state.t[len(free) - 1] - x_star.t[len(free) - 1]
             sfm.write_back(window, result.state)
+        self._gate_history.append((keyframe_time, offset, pull))
 
-    def _gate(self, offset: np.ndarray) -> bool:
-        """Gating against the SfM prediction: the GPS-minus-SfM offset changes slowly (the GPS error is
-        correlated, the SfM drifts smoothly); a change beyond ``gps_gate`` metres since the last
-        accepted fix is a GPS outlier (multipath jump). After ``gate_patience`` rejections in a row
-        the new offset is accepted (the SfM, not the GPS, may have jumped)."""
-        if self._offset is None or self._rejected >= self.config.gate_patience or \
-                np.linalg.norm(offset - self._offset) <= self.config.gps_gate:
-            self._offset, self._rejected = offset, 0
-            return False
+    def _gate(self, t: float, offset: np.ndarray) -> float | None:
+        """Gating against the SfM prediction; returns the innovation (m) of an outlier, else None.
+
+        With o_i the GPS-minus-SfM offset at keyframe i before its fusion and p_i the displacement
+        the fusion gave keyframe i, o_(i+1) = o_i - p_i + d_i, where d_i is what the GPS error and
+        the SfM drift added between i and i + 1. Both change slowly (a correlated GPS error, a
+        smooth drift), so the innovation o_j - o_r + sum(p_r ... p_(j-1)) = sum(d) over the last
+        ``gate_interval`` seconds is small, whatever the fusion pulled; beyond ``gps_gate`` metres
+        the fix is an outlier (multipath jump, also one interpolated over several keyframes). After
+        ``gate_max_age`` seconds without fused GPS, or ``gate_patience`` rejections in a row, the
+        GPS is believed again (the SfM, not the GPS, may have drifted or jumped)."""
+        cfg = self.config
+        history = [h for h in self._gate_history if h[0] >= t - cfg.gate_max_age]
+        self._gate_history = history
+        if not history or self._rejected >= cfg.gate_patience:
+            self._gate_history, self._rejected = [], 0
+            return None
+        r = max([i for i, h in enumerate(history) if h[0] <= t - cfg.gate_interval], default=0)
+        innovation = offset - history[r][1] + sum(h[2] for h in history[r:])
+        if np.linalg.norm(innovation) <= cfg.gps_gate:
+            self._rejected = 0
+            return None
         self._rejected += 1
-        return True
+        return float(np.linalg.norm(innovation))
 
     def _hold_pose(self, j: int) -> None:
         """A keyframe whose pose failed keeps its predecessor's pose (never NaN); logged by caller."""

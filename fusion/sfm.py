@@ -151,7 +151,7 @@ class IncrementalSfM:
         free = np.asarray(free)
         observers = free if observers is None else np.asarray(observers)
         pts = np.unique(np.concatenate([self.obs[k].point[(self.obs[k].point >= 0) & self.obs[k].inlier]
-                                        for k in free]))
+                                        for k in free] + [np.zeros(0, int)]))
         pts = pts[self.alive[pts]]
         cam_idx, pt_idx, uv, refs = [], [], [], []
         used_fixed = []
@@ -167,6 +167,8 @@ class IncrementalSfM:
             refs.append((k, sel))
             if k not in free:
                 used_fixed.append(k)
+        if not cam_idx:  # e.g. a pose predicted while turning in place, with nothing triangulated
+            raise SfMFailure(f"keyframes {free[0]}-{free[-1]}: no reconstructed point in view, no BA possible")
         cam_idx, pt_idx, uv = np.concatenate(cam_idx), np.concatenate(pt_idx), np.concatenate(uv)
         fixed = np.array(sorted(used_fixed), int)
         cams = np.r_[free, fixed]
@@ -225,7 +227,7 @@ class IncrementalSfM:
         t1 = time.perf_counter()
         self._triangulate(j)
         t2 = time.perf_counter()
-        free = np.arange(max(1, j - cfg.n + 1), j + 1)  # keyframe 0 stays the world frame
+        free = np.arange(max(self.base + 1, j - cfg.n + 1), j + 1)  # the map's first keyframe stays put
         observers = np.arange(max(0, j - cfg.N + 1), j + 1)
         self.local_ba(free, observers, cfg.lba_iterations)
         t3 = time.perf_counter()
