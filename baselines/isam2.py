@@ -7,7 +7,7 @@ well-conditioned points enter the graph (three views, a 2 degree triangulation a
 anchored (a 100 m prior): iSAM2 throws ``IndeterminantLinearSystemException`` on forward motion
 otherwise (design.md Sec. 5). At the registration in the GPS frame (Sec. 5.1) the map so far
 becomes iSAM2's first update, then every keyframe adds its projection factors (Huber-robust, 1 px),
-a ``GPSFactor`` (Huber-robust too: multipath jumps) and a weak motion prior. iSAM2's current
+a ``GPSFactor`` (Gaussian, no gating) and a weak motion prior. iSAM2's current
 estimate of the recent keyframes and points is written back to the front end, so that tracking
 continues in the GPS-corrected frame. If an update still fails, iSAM2 is rebuilt from all earlier
 factors at the front end's values, without that keyframe's new points and without the point the
@@ -47,10 +47,10 @@ class ISAM2Estimator:
         self.calibration = calibration.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
                                                     gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))
-        # Huber on the GPS too: a multipath jump pulls with a bounded force (measured on a 45 m jump:
-        # 5.9 m mean error instead of 19 m; Cauchy also down-weights the start's registration error)
-        self.gps_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
-                                                        gtsam.noiseModel.Isotropic.Sigma(3, gps_sigma))
+        # Gaussian GPS factors: a Huber kernel bounds a multipath jump's pull (45 m jump: 5.9 m mean
+        # error instead of 19 m) but lets the monocular scale run off when the GPS disagrees for
+        # long (a 1 s clock offset: 139 m instead of 9.7 m), so iSAM2 here has no GPS outlier gating
+        self.gps_noise = gtsam.noiseModel.Isotropic.Sigma(3, gps_sigma)
         self.point_anchor = gtsam.noiseModel.Isotropic.Sigma(3, POINT_ANCHOR_SIGMA)
         self.motion_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, MOTION_PRIOR_SIGMAS[0]),
                                                                    np.full(3, MOTION_PRIOR_SIGMAS[1])])
