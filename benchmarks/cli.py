@@ -114,7 +114,10 @@ def cmd_run(args) -> None:
 
     if args.k < 2:
         raise InputError(f"--k must be at least 2, got {args.k}")
-    spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed)
+    if not args.registration_distance > 0:
+        raise InputError(f"--registration-distance must be positive, got {args.registration_distance}")
+    spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed,
+                   registration_distance=args.registration_distance)
     if args.images is not None:
         scenario, fps = _image_scenario(args)
     else:
@@ -269,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--k", type=int, default=40, help="keyframes of the fusion window (Sec. 5.1)")
     run.add_argument("--weight-scale", type=float, default=1.0, help="beta (UBA) or gamma (IBA) times this")
     run.add_argument("--seed", type=int, default=0, help="seed of the RANSAC draws")
+    run.add_argument("--registration-distance", type=float, default=10.0,
+                     help="m of GPS travel between t0 and t1 of the registration (Sec. 5.1; default 10)")
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
 

@@ -50,11 +50,13 @@ class RunSpec:
     k: int = 40
     weight_scale: float = 1.0  # beta (UBA) or gamma (IBA) times this (Table 4)
     seed: int = 0
+    registration_distance: float = 10.0  # m of GPS between t0 and t1 (Sec. 5.1: "greater than 10 m")
 
     @property
     def name(self) -> str:
         weight = "" if self.weight_scale == 1.0 else f"_w{self.weight_scale:g}"
-        return f"{self.method}_k{self.k}{weight}"
+        registration = "" if self.registration_distance == 10.0 else f"_r{self.registration_distance:g}"
+        return f"{self.method}_k{self.k}{weight}{registration}"
 
 
 def gps_at_keyframes(scenario: Scenario) -> tuple[np.ndarray, dict]:
@@ -87,7 +89,7 @@ def keyframes(scenario: Scenario, gps: np.ndarray):
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
     calibration = scenario.camera.calibration
-    config = PipelineConfig(k=spec.k)
+    config = PipelineConfig(k=spec.k, registration_distance=spec.registration_distance)
     if spec.method == "sfm":
         return FusionPipeline(calibration, None, config, seed=spec.seed)
     if spec.method == "gps":
