@@ -179,6 +179,8 @@ def test_missing_scenario_and_bad_k(scenario_dir, tmp_path, capsys):
                    "nope")
     one_line_error(capsys, ["run", "--scenario", str(scenario_dir), "--method", "eba", "--k", "1",
                             "--out", str(tmp_path / "o")], "--k")
+    one_line_error(capsys, ["run", "--scenario", str(scenario_dir), "--method", "eba", "--registration-distance",
+                            "-5", "--out", str(tmp_path / "o")], "--registration-distance")
 
 
 def test_gps_log_outside_the_drive(scenario_dir, tmp_path, capsys):

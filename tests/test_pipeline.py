@@ -108,3 +108,18 @@ def test_eba_statuses_and_alpha(runs):
     fused = rows[rows.status == "fused"]
     assert len(fused) > 0.5 * len(rows)
     assert fused["alpha"].between(0.0, 1.0).all()
+
+
+def test_registration_waits_for_the_chosen_gps_distance(drive, runs, tmp_path):
+    """t1 of the registration (Sec. 5.1) is the first keyframe whose GPS is farther than
+    ``registration_distance`` from the first one; fusion starts there."""
+    far = run(RunSpec("eba", k=30, registration_distance=40.0), drive, tmp_path / "far")
+    assert far["run"] == "eba_k30_r40"
+    from benchmarks.runner import gps_at_keyframes
+
+    gps, _ = gps_at_keyframes(drive)
+    for summary_dir, distance in ((runs["eba"][1], 10.0), (tmp_path / "far", 40.0)):
+        rows = pd.read_csv(summary_dir / "keyframes.csv")
+        first_fused = int(np.flatnonzero(rows["status"].str.startswith("fused"))[0])
+        travelled = np.linalg.norm(gps[:first_fused + 1, :2] - gps[0, :2], axis=1)
+        assert travelled.max() > distance and travelled[:first_fused - 1].max() <= distance + 15.0
