@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from factors.projection import Calibration
 from fusion.frontend import FrontEnd, FrontEndConfig, FrontEndError
 from fusion.geodesy import LocalFrame
 
@@ -45,19 +46,17 @@ GPS_FORMATS = ("csv", "nmea", "gpx")
 
 # --- calibration ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Calibration:
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+class LensCalibration(Calibration):
+    """The pinhole intrinsics the SfM uses, and the lens distortion the front end removes."""
+
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # OpenCV k1, k2, p1, p2[, k3...]
 
     @property
     def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        return self.matrix()
 
 
-def read_calibration(path: Path) -> Calibration:
+def read_calibration(path: Path) -> LensCalibration:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such calibration file")
@@ -82,16 +81,16 @@ def read_calibration(path: Path) -> Calibration:
                          f"got {len(distortion)}")
     if not all(math.isfinite(v) for v in (*values.values(), *distortion)) or values["fx"] <= 0 or values["fy"] <= 0:
         raise InputError(f"{path}: fx and fy must be positive and every value finite")
-    return Calibration(**values, distortion=distortion)
+    return LensCalibration(**values, distortion=distortion)
 
 
-def _kitti_calibration(path: Path, text: str) -> Calibration:
+def _kitti_calibration(path: Path, text: str) -> LensCalibration:
     line = next((ln for ln in text.splitlines() if ln.strip()), "")
     numbers = line.split(":", 1)[-1].split()
     if len(numbers) != 12 or not _all_numbers(numbers):
         raise InputError(f"{path}: a KITTI calib.txt needs 12 numbers on its P0 line")
     P = np.array(numbers, float).reshape(3, 4)
-    return Calibration(P[0, 0], P[1, 1], P[0, 2], P[1, 2])
+    return LensCalibration(P[0, 0], P[1, 1], P[0, 2], P[1, 2])
 
 
 def _all_numbers(words: list[str]) -> bool:
@@ -240,7 +239,7 @@ def frame_times(count: int, fps: float | None, start_time: float | None, times_f
     return start_time + np.arange(count) / fps
 
 
-def image_scenario(frames: Frames, calibration: Calibration, gps: pd.DataFrame, times: np.ndarray,
+def image_scenario(frames: Frames, calibration: LensCalibration, gps: pd.DataFrame, times: np.ndarray,
                    config: FrontEndConfig = FrontEndConfig(), seed: int = 0, progress=None,
                    groundtruth=None, origin: LocalFrame | None = None) -> tuple[Scenario, float]:
     """The front end over the frames, and the scenario it makes; also returns the front end's images/s."""

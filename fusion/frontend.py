@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -72,7 +72,7 @@ class _Image:
     uv: np.ndarray  # (c, 2) corners, distorted pixels
     patches: np.ndarray  # (c, patch * patch) zero-mean, unit-norm
     track: np.ndarray  # (c,) track id
-    normalized: np.ndarray = field(default=None)  # (c, 2) undistorted normalised coordinates
+    normalized: np.ndarray  # (c, 2) undistorted normalised coordinates
 
 
 class FrontEnd:
@@ -166,9 +166,7 @@ class FrontEnd:
         uv = corners.reshape(-1, 2).astype(np.float64)
         inside = np.all((uv >= half + 1) & (uv < np.array(gray.shape[::-1]) - half - 1), axis=1)
         uv = uv[inside]
-        image = _Image(uv, _patches(gray, uv, c.patch), np.full(len(uv), -1, np.int64))
-        image.normalized = self._normalize(uv)
-        return image
+        return _Image(uv, _patches(gray, uv, c.patch), np.full(len(uv), -1, np.int64), self._normalize(uv))
 
     def _match(self, previous: _Image, current: _Image) -> None:
         """Mutual-best ZNCC pairs inside the search disc, filtered by an essential matrix; matched
@@ -205,7 +203,7 @@ class FrontEnd:
                 bad = ~self._epipolar_inliers(self._keyframe.normalized[a], image.normalized[b])
                 renamed = dict(zip(common[bad], self._next_track + np.arange(bad.sum())))
                 self._next_track += int(bad.sum())
-                for later in {id(image): image, id(self._current): self._current}.values():
+                for later in (image, self._current):  # a second pass on the same image finds nothing
                     cut = np.flatnonzero(np.isin(later.track, common[bad]))
                     later.track[cut] = [renamed[t] for t in later.track[cut]]
         image = _Image(image.uv, image.patches, image.track.copy(), image.normalized)
