@@ -23,6 +23,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fusion import FusionError  # noqa: E402
+from fusion.pipeline import PipelineConfig  # noqa: E402
 
 from .errors import InputError  # noqa: E402
 from .tomlfile import load_toml  # noqa: E402
@@ -116,8 +117,10 @@ def cmd_run(args) -> None:
         raise InputError(f"--k must be at least 2, got {args.k}")
     if not args.registration_distance > 0:
         raise InputError(f"--registration-distance must be positive, got {args.registration_distance}")
+    if not args.refinement_distance >= 0:
+        raise InputError(f"--refinement-distance must be 0 (never) or positive, got {args.refinement_distance}")
     spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed,
-                   registration_distance=args.registration_distance)
+                   registration_distance=args.registration_distance, refinement_distance=args.refinement_distance)
     if args.images is not None:
         scenario, fps = _image_scenario(args)
     else:
@@ -272,8 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--k", type=int, default=40, help="keyframes of the fusion window (Sec. 5.1)")
     run.add_argument("--weight-scale", type=float, default=1.0, help="beta (UBA) or gamma (IBA) times this")
     run.add_argument("--seed", type=int, default=0, help="seed of the RANSAC draws")
-    run.add_argument("--registration-distance", type=float, default=10.0,
-                     help="m of GPS travel between t0 and t1 of the registration (Sec. 5.1; default 10)")
+    run.add_argument("--registration-distance", type=float, default=PipelineConfig.registration_distance,
+                     help="m of GPS travel between t0 and t1 of the registration (Sec. 5.1; default %(default)g)")
+    run.add_argument("--refinement-distance", type=float, default=PipelineConfig.refinement_distance,
+                     help="m of GPS travel from t0 at which the registration's heading and scale are re-fitted "
+                          "to all GPS so far (default %(default)g; 0: never)")
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
 

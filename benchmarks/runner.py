@@ -50,13 +50,18 @@ class RunSpec:
     k: int = 40
     weight_scale: float = 1.0  # beta (UBA) or gamma (IBA) times this (Table 4)
     seed: int = 0
-    registration_distance: float = 10.0  # m of GPS between t0 and t1 (Sec. 5.1: "greater than 10 m")
+    registration_distance: float = PipelineConfig.registration_distance  # m of GPS between t0 and t1
+    refinement_distance: float = PipelineConfig.refinement_distance  # m of GPS when it is refined (0: never)
 
     @property
     def name(self) -> str:
+        """e.g. eba_k40; a non-default weight, registration or refinement distance is appended."""
         weight = "" if self.weight_scale == 1.0 else f"_w{self.weight_scale:g}"
-        registration = "" if self.registration_distance == 10.0 else f"_r{self.registration_distance:g}"
-        return f"{self.method}_k{self.k}{weight}{registration}"
+        registration = "" if self.registration_distance == PipelineConfig.registration_distance \
+            else f"_r{self.registration_distance:g}"
+        refinement = "" if self.refinement_distance == PipelineConfig.refinement_distance \
+            else f"_rf{self.refinement_distance:g}"
+        return f"{self.method}_k{self.k}{weight}{registration}{refinement}"
 
 
 def gps_at_keyframes(scenario: Scenario) -> tuple[np.ndarray, dict]:
@@ -89,7 +94,8 @@ def keyframes(scenario: Scenario, gps: np.ndarray):
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
     calibration = scenario.camera.calibration
-    config = PipelineConfig(k=spec.k, registration_distance=spec.registration_distance)
+    config = PipelineConfig(k=spec.k, registration_distance=spec.registration_distance,
+                            refinement_distance=spec.refinement_distance)
     if spec.method == "sfm":
         return FusionPipeline(calibration, None, config, seed=spec.seed)
     if spec.method == "gps":

@@ -22,7 +22,7 @@ from factors.projection import Calibration
 
 from .errors import FusionError
 from .problem import FusionProblem
-from .registration import RegistrationError, Similarity, register
+from .registration import RegistrationError, Similarity, heading_scale_refinement, register
 from .sfm import IncrementalSfM, SfMConfig, SfMFailure
 from .strategies import Strategy, bundle_adjust
 
@@ -76,6 +76,7 @@ class Estimator(Protocol):
 class PipelineConfig:
     k: int = 40  # keyframes of the fusion window (Sec. 5.1)
     registration_distance: float = 10.0  # m of GPS motion between t0 and t1 (Sec. 5.1)
+    refinement_distance: float = 50.0  # m of GPS motion from t0: heading and scale re-fitted (0: never)
     gps_gate: float = 15.0  # m: GPS moving against the SfM motion by more than this is an outlier
     gate_interval: float = 1.0  # s: the gate looks back this far (one fix period of a 1 Hz GPS)
     gate_max_age: float = 10.0  # s: after a longer gap in the fused GPS, the returning GPS is believed
@@ -100,6 +101,7 @@ class FusionPipeline:
         self._gate_history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, offset, pull), see _gate
         self._rejected = 0
         self._segment = (0, 0)  # first keyframe and first point of the map being registered
+        self._t0: int | None = None  # t0 of the registration, until it is refined
         self._diverged_since: float | None = None
 
     # --- Estimator ------------------------------------------------------------------------------
@@ -135,6 +137,8 @@ class FusionPipeline:
             self._try_register()
             if self.registration is not None:
                 report.status = "registered"
+        elif self._t0 is not None and posed:
+            self._refine_registration(j)
         t_fusion = time.perf_counter()
         if self.registration is not None and posed and report.status != "failed":
             predicted = report.status == "pose-predicted"
@@ -154,7 +158,7 @@ class FusionPipeline:
         self.sfm.restart(j)
         self._diverged_since = None
         if self.config.reregister_after_restart and self.registration is not None:
-            self.registration, self._gate_history = None, []
+            self.registration, self._gate_history, self._t0 = None, [], None
             self._segment = (j + 1, len(self.sfm.points))
             log.warning("keyframe %d: the re-initialised map will be registered to the GPS again", j)
 
@@ -189,12 +193,45 @@ class FusionPipeline:
             log.warning("registration postponed: %s", exc)
             return
         sfm = self.sfm
+        self._apply(similarity)
+        self.registration = similarity
+        self._t0 = t0 if self.config.refinement_distance > 0 else None
+        log.info("registered at keyframe %d (t0 = %.2f s, t1 = %.2f s): scale %.3f", len(self.gps) - 1,
+                 sfm.times[t0], sfm.times[t1], similarity.scale)
+
+    def _refine_registration(self, j: int) -> None:
+        """Once the GPS is ``refinement_distance`` from t0, heading, scale and position of the map
+        are re-fitted to every GPS position since t0 (the vertical is kept).
+
+        The paper's t1 (GPS "greater than 10 meters" away) gives a registration whose heading and
+        scale are off by the GPS error over ~10 m: a low-cost GPS moves 1.3-4.6 m per axis in 2-6 s
+        (the real phone GPS of comma2k19), i.e. 10-25 degrees over 10 m. The local fusion, whose
+        older keyframes are fixed, needs hundreds of keyframes to bend such an error away; one
+        similarity (no change to any reprojection error) removes it at once. The paper names this
+        as future work ("improvement to initialize the visual reconstruction in the GPS
+        coordinate system", Sec. 6)."""
+        t0 = self._t0
+        if self.gps[j] is None or np.linalg.norm(self.gps[j][:2] - self.gps[t0][:2]) <= self.config.refinement_distance:
+            return
+        span = [i for i in range(t0, j + 1) if self.gps[i] is not None and self.sfm.posed[i]]
+        try:
+            refinement = heading_scale_refinement(self.sfm.t[span], np.array([self.gps[i] for i in span]))
+        except RegistrationError as exc:
+            log.warning("registration not refined: %s", exc)
+            return
+        self._apply(refinement)
+        self.registration = refinement.after(self.registration)
+        self._t0, self._gate_history = None, []  # the gate's offsets were in the old frame
+        log.info("keyframe %d: registration refined over %d GPS positions: heading %+.2f deg, scale x %.3f", j,
+                 len(span), np.degrees(np.arctan2(refinement.R[1, 0], refinement.R[0, 0])), refinement.scale)
+
+    def _apply(self, similarity: Similarity) -> None:
+        """Map the current segment (its keyframes and points) by ``similarity``."""
+        first, first_point = self._segment
+        sfm = self.sfm
         sfm.R[first:] = np.einsum("ij,njk->nik", similarity.R, sfm.R[first:])
         sfm.t[first:] = similarity.apply(sfm.t[first:])
         sfm.points[first_point:] = similarity.apply(sfm.points[first_point:])
-        self.registration = similarity
-        log.info("registered at keyframe %d (t0 = %.2f s, t1 = %.2f s): scale %.3f", len(self.gps) - 1,
-                 sfm.times[t0], sfm.times[t1], similarity.scale)
 
     # --- the fusion step (Sec. 5.1, step 5) --------------------------------------------------------
     def _fusion_step(self, j: int, report: KeyframeReport) -> None:

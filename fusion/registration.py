@@ -35,6 +35,10 @@ class Similarity:
         """Camera-to-world rotations mapped to the new world."""
         return self.R @ R
 
+    def after(self, first: "Similarity") -> "Similarity":
+        """This similarity applied after ``first``."""
+        return Similarity(self.scale * first.scale, self.R @ first.R, self.apply(first.t))
+
     def inverse(self) -> "Similarity":
         return Similarity(1.0 / self.scale, self.R.T, -self.R.T @ self.t / self.scale)
 
@@ -78,3 +82,24 @@ def register(sfm_centres: np.ndarray, sfm_rotations: np.ndarray, gps: np.ndarray
     a = np.array([sfm_centres[0], sfm_centres[-1], sfm_centres[0] + d_sfm * up])
     b = np.array([gps[0], gps[-1], gps[0] + d_gps * np.array([0.0, 0.0, 1.0])])
     return similarity_from_points(a, b)
+
+
+def heading_scale_refinement(sfm_centres: np.ndarray, gps: np.ndarray) -> Similarity:
+    """The least-squares similarity from registered SfM centres to their GPS positions whose rotation
+    is about the vertical only: it corrects the heading, scale and position of a registration made
+    over a short baseline and keeps its vertical (a 2D GPS has no altitude to tell it).
+
+    Written by hand because it is the 2D case of Umeyama (1991) in closed form (yaw = atan2 of the
+    summed cross and dot products), which also holds for a straight, collinear path, where a 3D
+    solver leaves the roll about the path free."""
+    a, b = np.asarray(sfm_centres, float), np.asarray(gps, float)
+    ac, bc = a[:, :2] - a[:, :2].mean(0), b[:, :2] - b[:, :2].mean(0)
+    spread = float(np.sum(ac * ac))
+    if len(a) < 2 or not spread > 0:
+        raise RegistrationError("no horizontal motion to refine the registration with")
+    cross = float(np.sum(ac[:, 0] * bc[:, 1] - ac[:, 1] * bc[:, 0]))
+    dot = float(np.sum(ac * bc))
+    yaw = np.arctan2(cross, dot)
+    scale = np.hypot(cross, dot) / spread
+    R = Rotation.from_euler("z", yaw).as_matrix()
+    return Similarity(float(scale), R, b.mean(0) - scale * R @ a.mean(0))

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.runner import METHODS, RunSpec, run
 from benchmarks.simulate import SimulationConfig, simulate
-from fusion.registration import Similarity, register, similarity_from_points
+from fusion.registration import RegistrationError, Similarity, heading_scale_refinement, register, similarity_from_points
 
 DRIVE = {"route": [["straight", 120], ["turn", 90, 10], ["straight", 100]], "scene": {"vehicles": 4}}
 
@@ -52,6 +52,29 @@ def test_similarity_from_points_exact():
     T = similarity_from_points(a, S.apply(a))
     assert T.scale == pytest.approx(2.5, rel=1e-12)
     np.testing.assert_allclose(T.R, S.R, atol=1e-12)
+
+
+def test_heading_scale_refinement_recovers_a_yaw_similarity_on_a_straight_road():
+    """The refinement's similarity turns about the vertical only and is exact on noise-free data,
+    also on a collinear (straight) path, where a 3D fit would leave the roll free."""
+    rng = np.random.default_rng(5)
+    truth = Similarity(1.31, Rotation.from_euler("z", 0.2).as_matrix(), np.array([4.0, -2.0, 0.5]))
+    straight = np.column_stack([np.linspace(0, 60, 25), np.zeros(25), np.zeros(25)])
+    curved = rng.standard_normal((25, 3)) * [20, 20, 0]
+    for sfm in (straight, curved):
+        found = heading_scale_refinement(sfm, truth.apply(sfm))
+        np.testing.assert_allclose(found.apply(sfm), truth.apply(sfm), atol=1e-9)
+        assert found.scale == pytest.approx(1.31, rel=1e-12)
+        np.testing.assert_allclose(found.R, truth.R, atol=1e-12)
+    with pytest.raises(RegistrationError, match="no horizontal motion"):
+        heading_scale_refinement(np.zeros((5, 3)), np.ones((5, 3)))
+
+
+def test_similarity_composition():
+    a = Similarity(2.0, Rotation.from_euler("z", 0.3).as_matrix(), np.array([1.0, 2.0, 3.0]))
+    b = Similarity(0.5, Rotation.from_euler("x", -0.7).as_matrix(), np.array([-4.0, 0.0, 1.0]))
+    x = np.random.default_rng(0).standard_normal((4, 3))
+    np.testing.assert_allclose(b.after(a).apply(x), b.apply(a.apply(x)), atol=1e-12)
 
 
 def test_local_ba_never_increases_e(drive):
