@@ -1,10 +1,10 @@
 """The sequence level: every method is an ``Estimator`` fed one keyframe at a time.
 
 ``FusionPipeline`` is the paper's Sec. 5.1: the incremental SfM with local BA (steps 1-4), its
-registration in the GPS frame, then step 5 for every new keyframe: x* from one iteration of the LBA
-over the k most recent keyframes, and the chosen fusion BA (UBA / IBA / EBA) through the public
-``FusionProblem`` API with x1 = the newest keyframe's position and its GPS interpolated at the
-keyframe time. With ``strategy=None`` it is the plain SfM ("sfm"). ``GPSOnly`` is the "gps" row.
+registration in the GPS frame (refined once the GPS has moved 50 m: ``_refine_registration``), then
+step 5 for every new keyframe: x* from one iteration of the LBA over the k most recent keyframes,
+and the chosen fusion BA (UBA / IBA / EBA) through the public ``FusionProblem`` API with x1 = the
+newest keyframe's position and its GPS interpolated at the keyframe time. With ``strategy=None`` it is the plain SfM ("sfm"). ``GPSOnly`` is the "gps" row.
 The baselines (``baselines/``) implement the same interface, so the benchmark treats all alike.
 """
 
@@ -102,6 +102,7 @@ class FusionPipeline:
         self._rejected = 0
         self._segment = (0, 0)  # first keyframe and first point of the map being registered
         self._t0: int | None = None  # t0 of the registration, until it is refined
+        self._gated: set[int] = set()  # keyframes whose GPS the gate refused
         self._diverged_since: float | None = None
 
     # --- Estimator ------------------------------------------------------------------------------
@@ -137,14 +138,14 @@ class FusionPipeline:
             self._try_register()
             if self.registration is not None:
                 report.status = "registered"
-        elif self._t0 is not None and posed:
-            self._refine_registration(j)
         t_fusion = time.perf_counter()
         if self.registration is not None and posed and report.status != "failed":
             predicted = report.status == "pose-predicted"
             self._fusion_step(j, report)
             if predicted and report.status in ("sfm", "fused"):
                 report.status += "+pose-predicted"
+        if self._t0 is not None and report.status in ("sfm", "fused", "rejected"):
+            self._refine_registration(j)
         stages = {k: v - before[k] for k, v in vars(self.sfm.stage).items()}
         stages["fusion"] = time.perf_counter() - t_fusion
         report.stages = stages
@@ -201,7 +202,7 @@ class FusionPipeline:
 
     def _refine_registration(self, j: int) -> None:
         """Once the GPS is ``refinement_distance`` from t0, heading, scale and position of the map
-        are re-fitted to every GPS position since t0 (the vertical is kept).
+        are re-fitted to every GPS position since t0 that the gate accepted (the vertical is kept).
 
         The paper's t1 (GPS "greater than 10 meters" away) gives a registration whose heading and
         scale are off by the GPS error over ~10 m: a low-cost GPS moves 1.3-4.6 m per axis in 2-6 s
@@ -213,7 +214,7 @@ class FusionPipeline:
         t0 = self._t0
         if self.gps[j] is None or np.linalg.norm(self.gps[j][:2] - self.gps[t0][:2]) <= self.config.refinement_distance:
             return
-        span = [i for i in range(t0, j + 1) if self.gps[i] is not None and self.sfm.posed[i]]
+        span = [i for i in range(t0, j + 1) if self.gps[i] is not None and self.sfm.posed[i] and i not in self._gated]
         try:
             refinement = heading_scale_refinement(self.sfm.t[span], np.array([self.gps[i] for i in span]))
         except RegistrationError as exc:
@@ -268,6 +269,7 @@ class FusionPipeline:
         innovation = self._gate(keyframe_time, offset)
         if innovation is not None:
             report.status = "gps-outlier"
+            self._gated.add(j)
             log.info("keyframe %d: GPS moved %.1f m against the SfM motion within %.0f s (gate %.0f m): not fused",
                      j, innovation, cfg.gate_interval, cfg.gps_gate)
             return

@@ -70,6 +70,28 @@ def test_heading_scale_refinement_recovers_a_yaw_similarity_on_a_straight_road()
         heading_scale_refinement(np.zeros((5, 3)), np.ones((5, 3)))
 
 
+def test_registration_is_refined_once_the_gps_has_moved_far_enough(drive, tmp_path, caplog):
+    """The heading / scale refinement happens once, at the first keyframe whose GPS is more than
+    ``refinement_distance`` from t0; with 0 it never happens."""
+    import logging
+
+    from benchmarks.runner import gps_at_keyframes
+
+    gps, _ = gps_at_keyframes(drive)
+    travelled = np.linalg.norm(gps[:, :2] - gps[0, :2], axis=1)
+    with caplog.at_level(logging.INFO, logger="fusion.pipeline"):
+        run(RunSpec("sfm", k=30), drive, tmp_path / "refined")
+    refined = [r.getMessage() for r in caplog.records if "registration refined" in r.getMessage()]
+    assert len(refined) == 1
+    keyframe = int(refined[0].split()[1].rstrip(":"))
+    assert keyframe == int(np.flatnonzero(travelled > 50.0)[0])
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="fusion.pipeline"):
+        never = run(RunSpec("sfm", k=30, refinement_distance=0.0), drive, tmp_path / "never")
+    assert never["run"] == "sfm_k30_rf0"
+    assert not [r for r in caplog.records if "registration refined" in r.getMessage()]
+
+
 def test_similarity_composition():
     a = Similarity(2.0, Rotation.from_euler("z", 0.3).as_matrix(), np.array([1.0, 2.0, 3.0]))
     b = Similarity(0.5, Rotation.from_euler("x", -0.7).as_matrix(), np.array([-4.0, 0.0, 1.0]))
