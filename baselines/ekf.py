@@ -46,9 +46,9 @@ class EKFEstimator:
     def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
                  gps_sigma: float = GPS_SIGMA, position_noise: tuple[float, float] = (0.05, 0.02),
                  heading_noise: float = 0.003, scale_noise: float = 0.003):
-        self.front = FusionPipeline(calibration, None, replace(config, reregister_after_restart=False, refinement_distance=0.0),
-                                    seed,
-                                    name="ekf-odometry")  # one frame for the whole drive
+        # one frame for the whole drive: neither re-registered nor refined
+        front_config = replace(config, reregister_after_restart=False, refinement_distance=0.0)
+        self.front = FusionPipeline(calibration, None, front_config, seed, name="ekf-odometry")
         self.R_gps = np.eye(3) * gps_sigma**2
         self.position_noise, self.heading_noise, self.scale_noise = position_noise, heading_noise, scale_noise
         self.filter: ExtendedKalmanFilter | None = None

@@ -42,9 +42,9 @@ class ISAM2Estimator:
     def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
                  gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 1.0, relinearize_skip: int = 50,
                  partial_relinearization: bool = True):
-        self.front = FusionPipeline(calibration, None, replace(config, reregister_after_restart=False, refinement_distance=0.0),
-                                    seed,
-                                    name="isam2-front")  # one frame for the whole drive
+        # one frame for the whole drive: neither re-registered nor refined
+        front_config = replace(config, reregister_after_restart=False, refinement_distance=0.0)
+        self.front = FusionPipeline(calibration, None, front_config, seed, name="isam2-front")
         self.calibration = calibration.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
                                                     gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))

@@ -4,7 +4,8 @@
 registration in the GPS frame (refined once the GPS has moved 50 m: ``_refine_registration``), then
 step 5 for every new keyframe: x* from one iteration of the LBA over the k most recent keyframes,
 and the chosen fusion BA (UBA / IBA / EBA) through the public ``FusionProblem`` API with x1 = the
-newest keyframe's position and its GPS interpolated at the keyframe time. With ``strategy=None`` it is the plain SfM ("sfm"). ``GPSOnly`` is the "gps" row.
+newest keyframe's position and its GPS interpolated at the keyframe time. With ``strategy=None`` it
+is the plain SfM ("sfm"). ``GPSOnly`` is the "gps" row.
 The baselines (``baselines/``) implement the same interface, so the benchmark treats all alike.
 """
 
