@@ -64,6 +64,10 @@ class EKFEstimator:
         out[start:] = np.array(self._positions)
         return out
 
+    @property
+    def registrations(self) -> list[dict]:
+        return self.front.registrations
+
     def rotations(self) -> None:
         return None
 

@@ -72,6 +72,10 @@ class ISAM2Estimator:
         self._refresh_all()
         return self.front.positions()
 
+    @property
+    def registrations(self) -> list[dict]:
+        return self.front.registrations
+
     def rotations(self) -> np.ndarray:
         self._refresh_all()
         return self.front.rotations()

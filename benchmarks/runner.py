@@ -202,6 +202,7 @@ def run(spec: RunSpec, scenario: Scenario, out: Path, progress=None) -> dict:
         "wall_s": wall, "keyframes": int(len(rows)),
         "failures": int(rows["status"].isin(["failed", "fusion-failed"]).sum()),
         "statuses": {k: int(v) for k, v in rows["status"].value_counts().sort_index().items()},
+        "registrations": estimator.registrations,
         **gps_info, "versions": versions(),
     }
     _atomic(out / "trajectory.tum", lambda p: write_tum(p, trajectory))

@@ -72,6 +72,11 @@ class Estimator(Protocol):
         """(n, 3, 3) camera-to-world rotations, or None if the method has none."""
         ...
 
+    @property
+    def registrations(self) -> list[dict]:
+        """The registrations in the GPS frame so far, and their refinements (for summary.json)."""
+        ...
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
@@ -105,6 +110,7 @@ class FusionPipeline:
         self._t0: int | None = None  # t0 of the registration, until it is refined
         self._gated: set[int] = set()  # keyframes whose GPS the gate refused
         self._diverged_since: float | None = None
+        self._registrations: list[dict] = []
 
     # --- Estimator ------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:
@@ -112,6 +118,10 @@ class FusionPipeline:
 
     def rotations(self) -> np.ndarray:
         return self.sfm.R.copy()
+
+    @property
+    def registrations(self) -> list[dict]:
+        return list(self._registrations)
 
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t_start = time.perf_counter()
@@ -198,6 +208,8 @@ class FusionPipeline:
         self._apply(similarity)
         self.registration = similarity
         self._t0 = t0 if self.config.refinement_distance > 0 else None
+        self._registrations.append({"event": "registered", "keyframe": len(self.gps) - 1, "t0": t0, "t1": t1,
+                                    "scale": similarity.scale})
         log.info("registered at keyframe %d (t0 = %.2f s, t1 = %.2f s): scale %.3f", len(self.gps) - 1,
                  sfm.times[t0], sfm.times[t1], similarity.scale)
 
@@ -224,8 +236,11 @@ class FusionPipeline:
         self._apply(refinement)
         self.registration = refinement.after(self.registration)
         self._t0, self._gate_history = None, []  # the gate's offsets were in the old frame
+        heading = float(np.degrees(np.arctan2(refinement.R[1, 0], refinement.R[0, 0])))
+        self._registrations.append({"event": "refined", "keyframe": j, "gps_positions": len(span),
+                                    "heading_deg": heading, "scale": refinement.scale})
         log.info("keyframe %d: registration refined over %d GPS positions: heading %+.2f deg, scale x %.3f", j,
-                 len(span), np.degrees(np.arctan2(refinement.R[1, 0], refinement.R[0, 0])), refinement.scale)
+                 len(span), heading, refinement.scale)
 
     def _apply(self, similarity: Similarity) -> None:
         """Map the current segment (its keyframes and points) by ``similarity``."""
@@ -352,3 +367,7 @@ class GPSOnly:
 
     def rotations(self) -> None:
         return None
+
+    @property
+    def registrations(self) -> list[dict]:
+        return []  # the GPS is its own frame

@@ -70,26 +70,25 @@ def test_heading_scale_refinement_recovers_a_yaw_similarity_on_a_straight_road()
         heading_scale_refinement(np.zeros((5, 3)), np.ones((5, 3)))
 
 
-def test_registration_is_refined_once_the_gps_has_moved_far_enough(drive, tmp_path, caplog):
+def test_registration_is_refined_once_the_gps_has_moved_far_enough(drive, tmp_path):
     """The heading / scale refinement happens once, at the first keyframe whose GPS is more than
-    ``refinement_distance`` from t0; with 0 it never happens."""
-    import logging
-
+    ``refinement_distance`` from t0, and summary.json records it; with 0 it never happens."""
     from benchmarks.runner import gps_at_keyframes
 
     gps, _ = gps_at_keyframes(drive)
     travelled = np.linalg.norm(gps[:, :2] - gps[0, :2], axis=1)
-    with caplog.at_level(logging.INFO, logger="fusion.pipeline"):
-        run(RunSpec("sfm", k=30), drive, tmp_path / "refined")
-    refined = [r.getMessage() for r in caplog.records if "registration refined" in r.getMessage()]
-    assert len(refined) == 1
-    keyframe = int(refined[0].split()[1].rstrip(":"))
-    assert keyframe == int(np.flatnonzero(travelled > 50.0)[0])
-    caplog.clear()
-    with caplog.at_level(logging.INFO, logger="fusion.pipeline"):
-        never = run(RunSpec("sfm", k=30, refinement_distance=0.0), drive, tmp_path / "never")
+    summary = run(RunSpec("sfm", k=30), drive, tmp_path / "refined")
+    registered, refined = summary["registrations"]
+    assert registered["event"] == "registered" and refined["event"] == "refined"
+    assert registered["keyframe"] == int(np.flatnonzero(travelled > 10.0)[0])
+    assert refined["keyframe"] == int(np.flatnonzero(travelled > 50.0)[0])
+    assert refined["gps_positions"] == refined["keyframe"] + 1 - registered["t0"]
+    assert abs(refined["scale"] - 1.0) < 0.5 and abs(refined["heading_deg"]) < 30.0
+    never = run(RunSpec("sfm", k=30, refinement_distance=0.0), drive, tmp_path / "never")
     assert never["run"] == "sfm_k30_rf0"
-    assert not [r for r in caplog.records if "registration refined" in r.getMessage()]
+    assert [r["event"] for r in never["registrations"]] == ["registered"]
+    saved = json.loads((tmp_path / "refined" / "summary.json").read_text())
+    assert saved["registrations"] == summary["registrations"]
 
 
 def test_similarity_composition():
