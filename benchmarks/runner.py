@@ -167,6 +167,10 @@ def run(spec: RunSpec, scenario: Scenario, out: Path, progress=None) -> dict:
     finally:
         _Interrupt.in_run = False
     wall = time.perf_counter() - t0
+    if spec.method != "gps" and not estimator.registrations:
+        log.warning("%s: the GPS never got %g m from its first fix: the map was never registered in the GPS "
+                    "frame, nothing was fused and the positions are in the SfM's own frame", spec.name,
+                    spec.registration_distance)
     positions = estimator.positions()
     if not np.all(np.isfinite(positions)):  # never written: a bug, reported as such
         raise RuntimeError(f"{spec.name}: non-finite positions at keyframes {np.flatnonzero(~np.isfinite(positions).all(1))[:5]}")

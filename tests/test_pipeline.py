@@ -91,6 +91,12 @@ def test_registration_is_refined_once_the_gps_has_moved_far_enough(drive, tmp_pa
     assert saved["registrations"] == summary["registrations"]
 
 
+def test_a_run_that_never_registers_says_so(drive, tmp_path, caplog):
+    summary = run(RunSpec("eba", k=30, registration_distance=5000.0), drive, tmp_path / "never")
+    assert summary["registrations"] == [] and "fused" not in summary["statuses"]
+    assert any("never registered" in r.getMessage() for r in caplog.records if r.levelname == "WARNING")
+
+
 def test_similarity_composition():
     a = Similarity(2.0, Rotation.from_euler("z", 0.3).as_matrix(), np.array([1.0, 2.0, 3.0]))
     b = Similarity(0.5, Rotation.from_euler("x", -0.7).as_matrix(), np.array([-4.0, 0.0, 1.0]))
