@@ -50,7 +50,9 @@ class ISAM2Estimator:
                                                     gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))
         # Gaussian GPS factors: a Huber kernel bounds a multipath jump's pull (45 m jump: 5.9 m mean
         # error instead of 19 m) but lets the monocular scale run off when the GPS disagrees for
-        # long (a 1 s clock offset: 139 m instead of 9.7 m), so iSAM2 here has no GPS outlier gating
+        # long (a 1 s clock offset: 139 m instead of 9.7 m). The fusion pipeline's gate
+        # (fusion.pipeline.GPSGate) brought the jump to 5.0 m too, but after a turn in place it refused
+        # the GPS that iSAM2 needed to recover its heading (800 m mean error instead of 4.2 m): no gating
         self.gps_noise = gtsam.noiseModel.Isotropic.Sigma(3, gps_sigma)
         self.point_anchor = gtsam.noiseModel.Isotropic.Sigma(3, POINT_ANCHOR_SIGMA)
         self.motion_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, MOTION_PRIOR_SIGMAS[0]),

@@ -93,6 +93,51 @@ class PipelineConfig:
     sfm: SfMConfig = SfMConfig()
 
 
+class GPSGate:
+    """Gating of GPS fixes against the motion of an estimate; ``innovation`` returns the innovation
+    (m) of an outlier, else None.
+
+    With o_i the GPS-minus-estimate offset at keyframe i before its update and p_i the displacement
+    the update gave keyframe i, o_(i+1) = o_i - p_i + d_i, where d_i is what the GPS error and the
+    drift of the estimate added between i and i + 1. Both change slowly (a correlated GPS error, a
+    smooth drift), so the innovation o_j - o_r + sum(p_r ... p_(j-1)) = sum(d) over the last
+    ``interval`` seconds is small, whatever the updates pulled; beyond ``threshold`` metres the fix
+    is an outlier (multipath jump, also one interpolated over several keyframes). After ``max_age``
+    seconds without a recorded fix, or ``patience`` rejections in a row, the GPS is believed again
+    (the estimate, not the GPS, may have drifted or jumped)."""
+
+    def __init__(self, threshold: float, interval: float, max_age: float, patience: int):
+        self.threshold, self.interval, self.max_age, self.patience = threshold, interval, max_age, patience
+        self._history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, offset, pull) of accepted fixes
+        self._rejected = 0
+
+    @classmethod
+    def from_config(cls, config: "PipelineConfig") -> "GPSGate":
+        return cls(config.gps_gate, config.gate_interval, config.gate_max_age, config.gate_patience)
+
+    def innovation(self, t: float, offset: np.ndarray) -> float | None:
+        history = [h for h in self._history if h[0] >= t - self.max_age]
+        self._history = history
+        if not history or self._rejected >= self.patience:
+            self.reset()
+            return None
+        r = max([i for i, h in enumerate(history) if h[0] <= t - self.interval], default=0)
+        innovation = offset - history[r][1] + sum(h[2] for h in history[r:])
+        if np.linalg.norm(innovation) <= self.threshold:
+            self._rejected = 0
+            return None
+        self._rejected += 1
+        return float(np.linalg.norm(innovation))
+
+    def record(self, t: float, offset: np.ndarray, pull: np.ndarray) -> None:
+        """A fix the gate let through: its offset before the update and the update's pull."""
+        self._history.append((t, np.asarray(offset, float), np.asarray(pull, float)))
+
+    def reset(self) -> None:
+        """Forget the history (a new frame: registration, refinement, re-initialised map)."""
+        self._history, self._rejected = [], 0
+
+
 class FusionPipeline:
     """Incremental SfM + registration + fusion step (Sec. 5.1); ``strategy=None`` is SfM alone."""
 
@@ -104,8 +149,7 @@ class FusionPipeline:
         self.sfm = IncrementalSfM(calibration, config.sfm, seed)
         self.gps: list[np.ndarray | None] = []
         self.registration: Similarity | None = None
-        self._gate_history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, offset, pull), see _gate
-        self._rejected = 0
+        self.gate = GPSGate.from_config(config)
         self._segment = (0, 0)  # first keyframe and first point of the map being registered
         self._t0: int | None = None  # t0 of the registration, until it is refined
         self._gated: set[int] = set()  # keyframes whose GPS the gate refused
@@ -170,7 +214,8 @@ class FusionPipeline:
         self.sfm.restart(j)
         self._diverged_since = None
         if self.config.reregister_after_restart and self.registration is not None:
-            self.registration, self._gate_history, self._t0 = None, [], None
+            self.registration, self._t0 = None, None
+            self.gate.reset()
             self._segment = (j + 1, len(self.sfm.points))
             log.warning("keyframe %d: the re-initialised map will be registered to the GPS again", j)
 
@@ -235,7 +280,8 @@ class FusionPipeline:
             return
         self._apply(refinement)
         self.registration = refinement.after(self.registration)
-        self._t0, self._gate_history = None, []  # the gate's offsets were in the old frame
+        self._t0 = None
+        self.gate.reset()  # its offsets were in the old frame
         heading = float(np.degrees(np.arctan2(refinement.R[1, 0], refinement.R[0, 0])))
         self._registrations.append({"event": "refined", "keyframe": j, "gps_positions": len(span),
                                     "heading_deg": heading, "scale": refinement.scale})
@@ -282,7 +328,7 @@ class FusionPipeline:
             report.status = "map-reset"
             self._restart(j)
             return
-        innovation = self._gate(keyframe_time, offset)
+        innovation = self.gate.innovation(keyframe_time, offset)
         if innovation is not None:
             report.status = "gps-outlier"
             self._gated.add(j)
@@ -306,32 +352,7 @@ class FusionPipeline:
         if result.accepted:
             pull = result.state.t[len(free) - 1] - x_star.t[len(free) - 1]
             sfm.write_back(window, result.state)
-        self._gate_history.append((keyframe_time, offset, pull))
-
-    def _gate(self, t: float, offset: np.ndarray) -> float | None:
-        """Gating against the SfM prediction; returns the innovation (m) of an outlier, else None.
-
-        With o_i the GPS-minus-SfM offset at keyframe i before its fusion and p_i the displacement
-        the fusion gave keyframe i, o_(i+1) = o_i - p_i + d_i, where d_i is what the GPS error and
-        the SfM drift added between i and i + 1. Both change slowly (a correlated GPS error, a
-        smooth drift), so the innovation o_j - o_r + sum(p_r ... p_(j-1)) = sum(d) over the last
-        ``gate_interval`` seconds is small, whatever the fusion pulled; beyond ``gps_gate`` metres
-        the fix is an outlier (multipath jump, also one interpolated over several keyframes). After
-        ``gate_max_age`` seconds without fused GPS, or ``gate_patience`` rejections in a row, the
-        GPS is believed again (the SfM, not the GPS, may have drifted or jumped)."""
-        cfg = self.config
-        history = [h for h in self._gate_history if h[0] >= t - cfg.gate_max_age]
-        self._gate_history = history
-        if not history or self._rejected >= cfg.gate_patience:
-            self._gate_history, self._rejected = [], 0
-            return None
-        r = max([i for i, h in enumerate(history) if h[0] <= t - cfg.gate_interval], default=0)
-        innovation = offset - history[r][1] + sum(h[2] for h in history[r:])
-        if np.linalg.norm(innovation) <= cfg.gps_gate:
-            self._rejected = 0
-            return None
-        self._rejected += 1
-        return float(np.linalg.norm(innovation))
+        self.gate.record(keyframe_time, offset, pull)
 
     def _hold_pose(self, j: int) -> None:
         """A keyframe whose pose failed keeps its predecessor's pose (never NaN); logged by caller."""
