@@ -11,8 +11,6 @@ def _terminate(signum, frame):
 
 
 signal.signal(signal.SIGTERM, _terminate)  # first, before the slow imports below (then: runner's)
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")  # small dense systems: single-threaded BLAS is faster
 
 import argparse  # noqa: E402
 import logging  # noqa: E402

@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from fusion.geodesy import LocalFrame
 
 from .errors import InputError
-from .gps_model import GPSModel
+from .gps_model import GPSModel, simulate_gps
 from .scenario import Camera, Measurements, Scenario
 from .simulate import SimulationConfig, simulate
 from .trajectory import Trajectory, from_positions, read_kitti_poses
@@ -186,12 +186,9 @@ def kitti06_images_scenario(seed: int = 2011, root: Path | None = None, config=N
     if len(gt.t) < frames.count:
         raise InputError(f"{root / 'poses.txt'}: {len(gt.t)} poses for {frames.count} images")
     gt = Trajectory(gt.t[:frames.count], gt.positions[:frames.count], gt.rotations[:frames.count])
-    rng = np.random.default_rng(seed)
-    t_gps = np.arange(0.0, gt.t[-1] + 1e-9, 1.0)
-    xyz = gt.position_at(t_gps) + GPSModel().errors(t_gps, rng)
-    xyz[:, 2] = 0.0  # a 2D GPS
-    lat, lon, alt = KITTI00_ORIGIN.to_geodetic(xyz)
-    gps = pd.DataFrame({"t": t_gps, "lat": lat, "lon": lon, "alt": alt})
+    fixes = simulate_gps(GPSModel(), gt.t[-1], gt.position_at, np.random.default_rng(seed))
+    lat, lon, alt = KITTI00_ORIGIN.to_geodetic(fixes.xyz)
+    gps = pd.DataFrame({"t": fixes.t, "lat": lat, "lon": lon, "alt": alt})
     times = frame_times(frames.count, 10.0, 0.0, None, gps)
     scenario, fps = image_scenario(frames, calibration, gps, times, config or FrontEndConfig(), seed=seed,
                                    progress=progress, groundtruth=gt, origin=KITTI00_ORIGIN)

@@ -10,20 +10,17 @@ keyframes by status (gps-outlier, no-gps, rejected, failed, pose-predicted).
 from __future__ import annotations
 
 import argparse
+import json
 import os
+from pathlib import Path
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import pandas as pd
 
-import json  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import pandas as pd  # noqa: E402
-
-from .reproduce import CONFIGS, ReproduceConfig, plan, run_all, write_csv  # noqa: E402
-from .scenario import write_scenario  # noqa: E402
-from .simulate import SimulationConfig, simulate  # noqa: E402
-from .tomlfile import load_toml  # noqa: E402
+from .reproduce import CONFIGS, ReproduceConfig, plan, run_all, write_csv
+from .runner import METHODS
+from .scenario import write_scenario
+from .simulate import SimulationConfig, simulate
+from .tomlfile import load_toml
 
 QUICK = load_toml(CONFIGS / "quick.toml")
 FAULTS = {
@@ -36,7 +33,6 @@ FAULTS = {
     "few_matches_6s": {"faults": {"motion": {"few_matches": [[50.0, 6.0, 0.55]]}}},
     "turn_in_place": {"route": QUICK["route"][:3] + [["turn", 150, 2.0]] + QUICK["route"][3:]},
 }
-METHODS = ("sfm", "gps", "uba", "iba", "eba", "isam2", "ekf")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -15,19 +15,14 @@ images per second.
 from __future__ import annotations
 
 import argparse
-import os
+from pathlib import Path
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import pandas as pd
 
-from pathlib import Path  # noqa: E402
-
-import pandas as pd  # noqa: E402
-
-from . import datasets  # noqa: E402
-from .reproduce import write_csv  # noqa: E402
-from .runner import RunSpec, run  # noqa: E402
-from .scenario import write_scenario  # noqa: E402
+from . import datasets
+from .reproduce import write_csv
+from .runner import RunSpec, run
+from .scenario import write_scenario
 
 METHODS = ("sfm", "gps", "uba", "iba", "eba")
 

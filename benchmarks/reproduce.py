@@ -87,9 +87,7 @@ def plan(config: ReproduceConfig) -> list[RunSpec]:
 
 
 def _run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
-    """A worker: one run, in its own process (or Dask worker)."""
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    """A worker: one run, in its own process (or Dask worker; BLAS pinned by the package import)."""
     from .runner import run
     from .scenario import read_scenario
 

@@ -23,7 +23,7 @@ import datetime as dt
 import logging
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -247,8 +247,7 @@ def image_scenario(frames: Frames, calibration: LensCalibration, gps: pd.DataFra
         tracks = FrontEnd(calibration.K, calibration.distortion, config, seed).add_all(frames, progress)
     except FrontEndError as exc:
         raise InputError(f"{frames.path}: {exc}") from None
-    first = next(iter(frames))
-    height, width = first.shape[:2]
+    width, height = tracks.image_size
     valid = gps[["lat", "lon"]].notna().all(axis=1)
     if origin is None:
         if not valid.any():
@@ -258,9 +257,9 @@ def image_scenario(frames: Frames, calibration: LensCalibration, gps: pd.DataFra
     measurements = Measurements(keyframe_time=times[tracks.keyframe_frame], keyframe_frame=tracks.keyframe_frame,
                                 obs_keyframe=tracks.obs_keyframe, obs_track=tracks.obs_track, obs_uv=tracks.obs_uv)
     scenario = Scenario(
-        camera=Camera(calibration.fx, calibration.fy, calibration.cx, calibration.cy, int(width), int(height)),
+        camera=Camera(calibration.fx, calibration.fy, calibration.cx, calibration.cy, width, height),
         frame_rate=float(1.0 / np.median(np.diff(times))) if len(times) > 1 else 0.0, origin=origin,
-        config={"source": str(frames.path), "front_end": {k: getattr(config, k) for k in config.__dataclass_fields__}},
+        config={"source": str(frames.path), "front_end": asdict(config)},
         seed=seed, measurements=measurements, groundtruth=groundtruth,
         gps_t=gps["t"].to_numpy(float), gps_lat=gps["lat"].to_numpy(float), gps_lon=gps["lon"].to_numpy(float),
         gps_alt=gps["alt"].to_numpy(float),

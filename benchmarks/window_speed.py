@@ -11,19 +11,15 @@ measured in the same run, and the ratios. Figures, not assertions: timings belon
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import gtsam
+import numpy as np
 
-import gtsam  # noqa: E402
-import numpy as np  # noqa: E402
+from factors import gps_factor
+from fusion import EBA, IBA, UBA
 
-from factors import gps_factor  # noqa: E402
-from fusion import EBA, IBA, UBA  # noqa: E402
-
-from .window import make_window  # noqa: E402
+from .window import make_window
 
 
 def median_time(fn, repeats: int) -> float:

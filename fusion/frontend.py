@@ -61,6 +61,7 @@ class Tracks:
     obs_uv: np.ndarray  # (m, 2) undistorted pixels
     frames: int
     seconds: float
+    image_size: tuple[int, int]  # (width, height) of the images, pixels
 
     @property
     def frames_per_second(self) -> float:
@@ -92,11 +93,14 @@ class FrontEnd:
         self._current: _Image | None = None  # the image being added
         self._frames = 0
         self._seconds = 0.0
+        self._image_size: tuple[int, int] | None = None
 
     # --- per image ---------------------------------------------------------------------------
     def add(self, image: np.ndarray) -> None:
         t0 = time.perf_counter()
         gray = _gray(image)
+        if self._image_size is None:
+            self._image_size = (int(gray.shape[1]), int(gray.shape[0]))
         current = self._detect(gray)
         index = self._frames
         self._current = current
@@ -144,7 +148,7 @@ class FrontEnd:
         order = np.lexsort((track[keep], kf[keep]))
         _, renumbered = np.unique(track[keep][order], return_inverse=True)
         out = Tracks(np.array([i for i, _ in self._keyframes], np.int64), kf[keep][order],
-                     renumbered.astype(np.int64), uv[keep][order], self._frames, self._seconds)
+                     renumbered.astype(np.int64), uv[keep][order], self._frames, self._seconds, self._image_size)
         log.info("front end: %d images, %d keyframes, %d tracks, %d observations, %.1f images/s",
                  out.frames, len(out.keyframe_frame), renumbered.max() + 1, len(out.obs_track),
                  out.frames_per_second)

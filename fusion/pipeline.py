@@ -122,12 +122,12 @@ class GPSGate:
             self.reset()
             return None
         r = max([i for i, h in enumerate(history) if h[0] <= t - self.interval], default=0)
-        innovation = offset - history[r][1] + sum(h[2] for h in history[r:])
-        if np.linalg.norm(innovation) <= self.threshold:
+        innovation = float(np.linalg.norm(offset - history[r][1] + sum(h[2] for h in history[r:])))
+        if innovation <= self.threshold:
             self._rejected = 0
             return None
         self._rejected += 1
-        return float(np.linalg.norm(innovation))
+        return innovation
 
     def record(self, t: float, offset: np.ndarray, pull: np.ndarray) -> None:
         """A fix the gate let through: its offset before the update and the update's pull."""

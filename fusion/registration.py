@@ -93,10 +93,10 @@ def heading_scale_refinement(sfm_centres: np.ndarray, gps: np.ndarray) -> Simila
     summed cross and dot products), which also holds for a straight, collinear path, where a 3D
     solver leaves the roll about the path free."""
     a, b = np.asarray(sfm_centres, float), np.asarray(gps, float)
+    if len(a) < 2 or not np.ptp(a[:, :2], axis=0).any():
+        raise RegistrationError("no horizontal motion to refine the registration with")
     ac, bc = a[:, :2] - a[:, :2].mean(0), b[:, :2] - b[:, :2].mean(0)
     spread = float(np.sum(ac * ac))
-    if len(a) < 2 or not spread > 0:
-        raise RegistrationError("no horizontal motion to refine the registration with")
     cross = float(np.sum(ac[:, 0] * bc[:, 1] - ac[:, 1] * bc[:, 0]))
     dot = float(np.sum(ac * bc))
     yaw = np.arctan2(cross, dot)
