@@ -11,7 +11,7 @@ scale, so the state carries them:
 
 Q per keyframe (random walks scaled by the distance travelled d = |u|):
     position (0.05 d + 0.02 m)^2, heading (0.003 rad/sqrt(m))^2 d, log-scale (0.003 /sqrt(m))^2 d.
-R: the GPS model's stationary error, 3.35 m per axis. A GPS fix whose innovation has a Mahalanobis
+R: ``gps_sigma`` per axis (the runner passes the GPS model's stationary error). A GPS fix whose innovation has a Mahalanobis
 distance beyond the chi-square 99.9 % quantile (3 dof) is rejected and counted (status "gps-outlier").
 Filtered, not smoothed: a keyframe's position is the estimate at its time.
 """
@@ -27,11 +27,10 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from factors.projection import Calibration
-from fusion.pipeline import FusionPipeline, Keyframe, KeyframeReport, PipelineConfig
+from fusion.sequence.pipeline import FusionPipeline, Keyframe, KeyframeReport, KeyframeStatus, PipelineConfig
 
 log = logging.getLogger(__name__)
 
-GPS_SIGMA = 3.35  # m per axis (benchmarks.gps_model's stationary error)
 GATE = chi2.ppf(0.999, 3)
 
 
@@ -43,18 +42,19 @@ def _rz(psi: float) -> np.ndarray:
 class EKFEstimator:
     name = "ekf"
 
-    def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
-                 gps_sigma: float = GPS_SIGMA, position_noise: tuple[float, float] = (0.05, 0.02),
+    def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
+                 seed: int = 0, position_noise: tuple[float, float] = (0.05, 0.02),
                  heading_noise: float = 0.003, scale_noise: float = 0.003):
-        # one frame for the whole drive: neither re-registered nor refined
-        front_config = replace(config, reregister_after_restart=False, refinement_distance=0.0)
+        """``gps_sigma``: the GPS error per axis (m) the filter assumes (a user rarely knows it)."""
+        # one frame for the whole drive: neither re-registered nor refit
+        front_config = replace(config, reregister_after_restart=False, refit_distance=0.0)
         self.front = FusionPipeline(calibration, None, front_config, seed, name="ekf-odometry")
+        self.gps_sigma = gps_sigma
         self.R_gps = np.eye(3) * gps_sigma**2
         self.position_noise, self.heading_noise, self.scale_noise = position_noise, heading_noise, scale_noise
         self.filter: ExtendedKalmanFilter | None = None
         self._positions: list[np.ndarray] = []
         self._last_sfm: np.ndarray | None = None
-        self.rejected = 0
 
     def positions(self) -> np.ndarray:
         if self.filter is None:  # never registered: the SfM's own positions
@@ -79,7 +79,7 @@ class EKFEstimator:
         if self.front.registration is not None and self.filter is None:
             self._start = j
             self._init(self.front.positions()[j])
-            report.status = "registered"
+            report.status = KeyframeStatus.REGISTERED
         elif self.filter is not None:
             report.status = self._step(j, keyframe.gps)
         if self.filter is not None:
@@ -91,11 +91,11 @@ class EKFEstimator:
     def _init(self, position: np.ndarray) -> None:
         f = ExtendedKalmanFilter(dim_x=5, dim_z=3)
         f.x = np.r_[position, 0.0, 0.0]
-        f.P = np.diag([*(np.full(3, GPS_SIGMA**2)), 0.05**2, 0.05**2])
+        f.P = np.diag([*(np.full(3, self.gps_sigma**2)), 0.05**2, 0.05**2])
         self.filter = f
         self._last_sfm = position.copy()
 
-    def _step(self, j: int, gps: np.ndarray | None) -> str:
+    def _step(self, j: int, gps: np.ndarray | None) -> KeyframeStatus:
         f = self.filter
         sfm = self.front.positions()[j]
         u = sfm - self._last_sfm
@@ -114,12 +114,11 @@ class EKFEstimator:
         f.x = np.r_[p + step, psi, l]
         f.P = F @ f.P @ F.T + Q
         if gps is None:
-            return "no-gps"
+            return KeyframeStatus.NO_GPS
         H = np.hstack([np.eye(3), np.zeros((3, 2))])
         y = gps - f.x[:3]
         S = H @ f.P @ H.T + self.R_gps
         if y @ np.linalg.solve(S, y) > GATE:
-            self.rejected += 1
-            return "gps-outlier"
+            return KeyframeStatus.GPS_OUTLIER
         f.update(gps, HJacobian=lambda x: H, Hx=lambda x: x[:3], R=self.R_gps)
-        return "fused"
+        return KeyframeStatus.FUSED

@@ -5,7 +5,7 @@ The SfM front end (``fusion.sfm``) gives data association and initial values: ea
 pose by P3P RANSAC, its new points by triangulation and their refinement by the local BA. Only
 well-conditioned points enter the graph (three views, a 2 degree triangulation angle), each weakly
 anchored (a 100 m prior): iSAM2 throws ``IndeterminantLinearSystemException`` on forward motion
-otherwise (design.md Sec. 5). At the registration in the GPS frame (Sec. 5.1) the map so far
+otherwise (docs/facts.md). At the registration in the GPS frame (Sec. 5.1) the map so far
 becomes iSAM2's first update, then every keyframe adds its projection factors (Huber-robust, 1 px),
 a ``GPSFactor`` (Gaussian, no gating) and a weak motion prior. iSAM2's current
 estimate of the recent keyframes and points is written back to the front end, so that tracking
@@ -25,7 +25,8 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from factors.projection import Calibration
-from fusion.pipeline import FusionPipeline, Keyframe, KeyframeReport, PipelineConfig
+from fusion.sequence.pipeline import FusionPipeline, Keyframe, KeyframeReport, KeyframeStatus, PipelineConfig
+from fusion.sequence.sfm import triangulation_angle
 
 log = logging.getLogger(__name__)
 
@@ -33,19 +34,19 @@ MIN_ANGLE_DEG = 2.0  # points enter the graph with three views and this triangul
 POINT_ANCHOR_SIGMA = 100.0  # m: a prior on each point at its triangulation, too weak to bias it
 MOTION_PRIOR_SIGMAS = (0.1, 10.0)  # rad, m: between consecutive keyframes; negligible next to the images
 MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fails
-GPS_SIGMA = 3.35  # m per axis: the GPS model's stationary error (sqrt(3.2^2 + 1.0^2), benchmarks.gps_model)
 
 
 class ISAM2Estimator:
     name = "isam2"
 
-    def __init__(self, calibration: Calibration, config: PipelineConfig = PipelineConfig(), seed: int = 0,
-                 gps_sigma: float = GPS_SIGMA, relinearize_threshold: float = 1.0, relinearize_skip: int = 50,
+    def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
+                 seed: int = 0, relinearize_threshold: float = 1.0, relinearize_skip: int = 50,
                  partial_relinearization: bool = True):
-        # one frame for the whole drive: neither re-registered nor refined
-        front_config = replace(config, reregister_after_restart=False, refinement_distance=0.0)
+        """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it)."""
+        # one frame for the whole drive: neither re-registered nor refit
+        front_config = replace(config, reregister_after_restart=False, refit_distance=0.0)
         self.front = FusionPipeline(calibration, None, front_config, seed, name="isam2-front")
-        self.calibration = calibration.to_gtsam()
+        self.calibration = calibration.undistorted.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
                                                     gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))
         # Gaussian GPS factors: a Huber kernel bounds a multipath jump's pull (45 m jump: 5.9 m mean
@@ -91,8 +92,8 @@ class ISAM2Estimator:
         if front.registration is not None:
             if self.isam is None:
                 self._start(j)
-                report.status = "registered"
-            elif report.status == "failed":  # the held pose enters, tied by the motion prior alone
+                report.status = KeyframeStatus.REGISTERED
+            elif report.status == KeyframeStatus.FAILED:  # the held pose enters, tied by the motion prior alone
                 self._update(j, keyframe)
             else:
                 report.status = self._update(j, keyframe)
@@ -114,7 +115,7 @@ class ISAM2Estimator:
             self._add_observations(graph, values, k)
         self._commit(graph, values)
 
-    def _update(self, j: int, keyframe: Keyframe) -> str:
+    def _update(self, j: int, keyframe: Keyframe) -> KeyframeStatus:
         sfm = self.front.sfm
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(X(j), gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j]))
@@ -124,9 +125,9 @@ class ISAM2Estimator:
         graph.add(gtsam.BetweenFactorPose3(X(j - 1), X(j), gtsam.Pose3(gtsam.Rot3(sfm.R[j - 1]), sfm.t[j - 1])
                                            .between(gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j])), self.motion_prior))
         self._add_observations(graph, values, j)
-        status = "fused" if keyframe.gps is not None else "no-gps"
+        status = KeyframeStatus.FUSED if keyframe.gps is not None else KeyframeStatus.NO_GPS
         if not self._commit(graph, values):
-            status = "recovered"
+            status = KeyframeStatus.RECOVERED
         self._write_back(j)
         return status
 
@@ -146,7 +147,8 @@ class ISAM2Estimator:
                 continue
             if p not in self.in_graph_points:
                 views = self._views(p, k)
-                if len(views) < 3 or self._angle(p, views) < MIN_ANGLE_DEG:
+                if len(views) < 3 or triangulation_angle(sfm.points[p], sfm.t[views[0][0]],
+                                                         sfm.t[views[-1][0]]) < MIN_ANGLE_DEG:
                     continue  # ill-conditioned: kept out of the graph
                 values.insert(L(p), sfm.points[p])
                 # a weak anchor: a point that turns behind a camera (zero Jacobian) or loses its
@@ -158,12 +160,6 @@ class ISAM2Estimator:
                                                                    self.calibration))
             else:
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(o.uv[i], self.pixel, X(k), L(p), self.calibration))
-
-    def _angle(self, p: int, views: list[tuple[int, int]]) -> float:
-        """Triangulation angle (degrees) between the first and last views of point p."""
-        sfm = self.front.sfm
-        a, b = sfm.points[p] - sfm.t[views[0][0]], sfm.points[p] - sfm.t[views[-1][0]]
-        return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
 
     def _views(self, p: int, k: int) -> list[tuple[int, int]]:
         sfm = self.front.sfm
@@ -236,12 +232,12 @@ class ISAM2Estimator:
         for k in range(lo, j + 1):
             if self.isam.valueExists(X(k)):
                 pose = self.isam.calculateEstimatePose3(X(k))
-                sfm.R[k], sfm.t[k] = pose.rotation().matrix(), pose.translation()
+                sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
         for k in range(max(0, j - 2), j + 1):
             o = sfm.obs[k]
             for p in np.unique(o.point[o.point >= 0]):
                 if int(p) in self.in_graph_points:
-                    sfm.points[p] = self.isam.calculateEstimatePoint3(L(int(p)))
+                    sfm.set_point(p, self.isam.calculateEstimatePoint3(L(int(p))))
 
     def _refresh_all(self) -> None:
         if self.isam is None:
@@ -251,7 +247,7 @@ class ISAM2Estimator:
         for k in range(sfm.n_keyframes):
             if estimate.exists(X(k)):
                 pose = estimate.atPose3(X(k))
-                sfm.R[k], sfm.t[k] = pose.rotation().matrix(), pose.translation()
+                sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
 
 
 def _named_points(exc: Exception) -> set[int]:

@@ -1,43 +1,36 @@
-"""``gpsfusion``: the command line. Bad input gives one line on stderr and a non-zero exit."""
+"""``gpsfusion``: the command line, a thin layer over the library that writes files. Bad input gives
+one line on stderr and exit code 2; long runs show a progress bar on a terminal and end with a short
+summary of what was written where."""
 
 from __future__ import annotations
 
+import argparse
+import logging
 import os
-import signal
+import sys
+import time
+from pathlib import Path
 
+import numpy as np
 
-def _terminate(signum, frame):
-    raise KeyboardInterrupt  # SIGTERM as SIGINT: files are written atomically, runs resume
+from fusion import FusionError, InputError
+from fusion.sequence import PipelineConfig
 
-
-signal.signal(signal.SIGTERM, _terminate)  # first, before the slow imports below (then: runner's)
-
-import argparse  # noqa: E402
-import logging  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from fusion import FusionError  # noqa: E402
-from fusion.pipeline import PipelineConfig  # noqa: E402
-
-from .errors import InputError  # noqa: E402
-from .tomlfile import load_toml  # noqa: E402
+from . import program
+from .config import load_toml
 
 log = logging.getLogger("gpsfusion")
 
 
 # --- simulate --------------------------------------------------------------------------------------
 def cmd_simulate(args) -> None:
-    from fusion.geodesy import LocalFrame
+    from fusion.sequence.geodesy import LocalFrame
+    from fusion.sequence.scenario import read_gps_csv, write_scenario
+    from fusion.sequence.trajectory import from_positions, read_kitti_poses, read_tum
 
     from . import datasets
-    from .scenario import write_scenario
     from .simulate import SimulationConfig, simulate
     from .summary import scenario_summary
-    from .trajectory import from_positions, read_kitti_poses, read_tum
 
     t0 = time.perf_counter()
     data = load_toml(args.config) if args.config else {}
@@ -64,10 +57,10 @@ def cmd_simulate(args) -> None:
         if args.trajectory:
             raise InputError("--dataset and --trajectory cannot be combined")
         scenario = {
-            "kitti00": lambda: datasets.kitti00_scenario(low_cost_gps=False),
-            "kitti00-lowcost": lambda: datasets.kitti00_scenario(low_cost_gps=True, seed=config.seed),
-            "kitti06-images": lambda: datasets.kitti06_images_scenario(seed=config.seed)[0],
-            "comma2k19": lambda: datasets.comma2k19_scenario(config),
+            "kitti00": lambda: datasets.kitti00_scenario(low_cost_gps=False, data=args.data),
+            "kitti00-lowcost": lambda: datasets.kitti00_scenario(low_cost_gps=True, seed=config.seed, data=args.data),
+            "kitti06-images": lambda: datasets.kitti06_images_scenario(seed=config.seed, data=args.data)[0],
+            "comma2k19": lambda: datasets.comma2k19_scenario(config, data=args.data),
         }[args.dataset]()
     else:
         trajectory = None
@@ -78,8 +71,6 @@ def cmd_simulate(args) -> None:
             elif fmt == "kitti":
                 trajectory = read_kitti_poses(args.trajectory)
             else:
-                from .scenario import read_gps_csv
-
                 track = read_gps_csv(args.trajectory).dropna()
                 if len(track) < 2:
                     raise InputError(f"{args.trajectory}: fewer than 2 valid rows")
@@ -108,17 +99,18 @@ def cmd_simulate(args) -> None:
 
 # --- run -------------------------------------------------------------------------------------------
 def cmd_run(args) -> None:
+    from fusion.sequence.scenario import read_scenario
+
     from .runner import RunSpec, run
-    from .scenario import read_scenario
 
     if args.k < 2:
         raise InputError(f"--k must be at least 2, got {args.k}")
     if not args.registration_distance > 0:
         raise InputError(f"--registration-distance must be positive, got {args.registration_distance}")
-    if not args.refinement_distance >= 0:
-        raise InputError(f"--refinement-distance must be 0 (never) or positive, got {args.refinement_distance}")
+    if not args.refit_distance >= 0:
+        raise InputError(f"--refit-distance must be 0 (never) or positive, got {args.refit_distance}")
     spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed,
-                   registration_distance=args.registration_distance, refinement_distance=args.refinement_distance)
+                   registration_distance=args.registration_distance, refit_distance=args.refit_distance)
     if args.images is not None:
         scenario, fps = _image_scenario(args)
     else:
@@ -126,18 +118,16 @@ def cmd_run(args) -> None:
             raise InputError("--calib and --gps go with --images (a scenario directory has its own)")
         scenario = read_scenario(args.scenario)
     with _progress("keyframes", scenario.measurements.n_keyframes) as progress:
-        summary = run(spec, scenario, args.out, progress)
+        summary, result = run(spec, scenario, args.out, progress)
     print(format_run_summary(summary, args.out))
     if args.images is not None:
-        import pandas as pd
+        from fusion.sequence.inputs import write_latlon
 
         from .plots import top_view
-        from .user_input import write_latlon
 
-        rows = pd.read_csv(args.out / "keyframes.csv")
-        xyz = rows[["x", "y", "z"]].to_numpy()
-        write_latlon(args.out / "trajectory_latlon.csv", rows["t"].to_numpy(), xyz, scenario.origin)
-        top_view(args.out / "topview.png", {args.method: xyz, "gps": scenario.gps_local()},
+        trajectory = result.trajectory
+        write_latlon(args.out / "trajectory_latlon.csv", trajectory.t, trajectory.positions, scenario.origin)
+        top_view(args.out / "topview.png", {args.method: trajectory.positions, "gps": scenario.gps_local()},
                  title=f"{args.method}: fused trajectory and GPS", markers=True)
         print(f"  also trajectory_latlon.csv, topview.png and the scenario in {args.out}/scenario/ "
               f"(front end {fps:.1f} images/s)")
@@ -145,8 +135,8 @@ def cmd_run(args) -> None:
 
 def _image_scenario(args):
     """A user's frames, calibration and GPS log as a scenario (written to OUT/scenario/)."""
-    from .scenario import write_scenario
-    from .user_input import frame_times, image_scenario, open_frames, read_calibration, read_gps_log
+    from fusion.sequence.inputs import frame_times, image_scenario, open_frames, read_calibration, read_gps_log
+    from fusion.sequence.scenario import write_scenario
 
     if args.calib is None or args.gps is None:
         raise InputError("--images needs --calib FILE and --gps FILE")
@@ -154,7 +144,8 @@ def _image_scenario(args):
     calibration = read_calibration(args.calib)
     fmt = args.gps_format or {".gpx": "gpx", ".nmea": "nmea"}.get(args.gps.suffix.lower(), "csv")
     gps = read_gps_log(args.gps, fmt)
-    times = frame_times(frames.count, args.fps or frames.fps, args.start_time, args.times, gps)
+    times = frame_times(frames.count, args.fps if args.fps is not None else frames.fps, args.start_time,
+                        args.times, gps)
     fixes = gps["t"][gps[["lat", "lon"]].notna().all(axis=1)]
     if fixes.empty or fixes.max() < times[0] or fixes.min() > times[-1]:
         raise InputError(f"{args.gps}: no GPS fix inside the frames' time span "
@@ -194,10 +185,10 @@ def cmd_reproduce(args) -> None:
                         report=lambda line: print(line, flush=True))
     print(f"reproduce finished in {time.perf_counter() - t0:.0f} s; wrote to {args.out}/: {', '.join(written)} "
           f"and runs/<run>/ (trajectory.tum, trajectory.kitti, keyframes.csv, summary.json)")
-    if args.update_reference:
+    if args.update_reference is not None:
         from .reproduce import update_reference
 
-        target = update_reference(args.out, quick=args.quick)
+        target = update_reference(args.out, args.update_reference, quick=args.quick)
         print(f"reference results updated in {target}/")
 
 
@@ -251,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--dataset", choices=["kitti00", "kitti00-lowcost", "kitti06-images", "comma2k19"],
                      help="real data: KITTI-00 features with their GPS (or low-cost GPS), the 51 KITTI-06 "
                           "images through the front end, or the comma2k19 minute")
+    sim.add_argument("--data", type=Path, help="the real data for --dataset (default: $GPSFUSION_DATA, else "
+                     "the repository's data/)")
     sim.add_argument("--seed", type=int)
     sim.add_argument("--faults", type=Path, help="TOML of injected faults (benchmarks/faults.py)")
     sim.add_argument("--out", type=Path, required=True)
@@ -275,8 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="seed of the RANSAC draws")
     run.add_argument("--registration-distance", type=float, default=PipelineConfig.registration_distance,
                      help="m of GPS travel between t0 and t1 of the registration (Sec. 5.1; default %(default)g)")
-    run.add_argument("--refinement-distance", type=float, default=PipelineConfig.refinement_distance,
-                     help="m of GPS travel from t0 at which the registration's heading and scale are re-fitted "
+    run.add_argument("--refit-distance", type=float, default=PipelineConfig.refit_distance,
+                     help="m of GPS travel from t0 at which the registration's heading and scale are refit "
                           "to all GPS so far (default %(default)g; 0: never)")
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
@@ -288,8 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
     rep.add_argument("--dask-scheduler", metavar="ADDRESS", help="send the runs to a Dask distributed cluster")
     rep.add_argument("--out", type=Path, required=True)
-    rep.add_argument("--update-reference", action="store_true",
-                     help="copy the resulting CSVs to benchmarks/reference/ (re-baseline)")
+    rep.add_argument("--update-reference", type=Path, nargs="?", const=Path("benchmarks/reference"),
+                     metavar="DIR", help="copy the resulting CSVs into the checkout's reference folder "
+                     "(default: ./benchmarks/reference, run from the repository's root): a re-baseline")
     rep.set_defaults(func=cmd_reproduce)
 
     chk = sub.add_parser("check", help="compare a runs.csv with reference results")
@@ -303,9 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .runner import install_signal_handlers
-
-    install_signal_handlers()
+    program.start()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,

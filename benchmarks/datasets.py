@@ -1,11 +1,10 @@
 """Loaders of the real data: each produces the same scenario directory as the simulator.
 
-- KITTI ground-truth trajectories (``../shared/data/kitti/``): a drive to simulate along
-  (``trajectory.read_kitti_poses``).
+- KITTI ground-truth trajectories (``data/kitti/``): drives to simulate along (``kitti_trajectory``).
 - KITTI-00 real features shipped in the gtsam wheel (``VO_stereo_factors00.txt``, left image only:
   monocular) with that drive's own GPS/INS (``KittiGps_converted.txt``, RTK-grade), optionally with
   the low-cost error model added on top. Real measurements: no ``truth.npz``.
-- The comma2k19 minute (``../shared/data/comma2k19_example1/``): a real phone GPS (Qualcomm) and the
+- The comma2k19 minute (``data/comma2k19_example1/``): a real phone GPS (Qualcomm) and the
   reference poses of a GNSS/INS/vision solution; measurements simulated along the real trajectory.
 """
 
@@ -22,33 +21,38 @@ import pandas as pd
 from pyproj import Transformer
 from scipy.spatial.transform import Rotation
 
-from fusion.geodesy import LocalFrame
+from factors.projection import Calibration
+from fusion import InputError
+from fusion.sequence.frontend import FrontEndConfig
+from fusion.sequence.geodesy import LocalFrame
+from fusion.sequence.inputs import frame_times, image_scenario, open_frames, read_calibration
+from fusion.sequence.registration import fit_heading_scale
+from fusion.sequence.scenario import Measurements, Scenario
+from fusion.sequence.sfm import MAX_TRACK_VIEWS
+from fusion.sequence.trajectory import Trajectory, from_positions, read_kitti_poses
 
-from .errors import InputError
 from .gps_model import GPSModel, simulate_gps
-from .scenario import Camera, Measurements, Scenario
 from .simulate import SimulationConfig, simulate
-from .trajectory import Trajectory, from_positions, read_kitti_poses
 
 log = logging.getLogger(__name__)
 
-def _shared_data() -> Path:
-    """The workplace's read-only data: $GPSFUSION_SHARED_DATA, else ../shared/data beside the checkout,
-    else /work/shared/data."""
-    candidates = [os.environ.get("GPSFUSION_SHARED_DATA"), Path(__file__).resolve().parents[2] / "shared" / "data",
-                  "/work/shared/data"]
-    for candidate in candidates:
-        if candidate and Path(candidate).is_dir():
-            return Path(candidate)
-    return Path(candidates[1])
+REPOSITORY_DATA = Path(__file__).resolve().parents[1] / "data"  # in a clone (data/README.md)
 
 
-SHARED_DATA = _shared_data()
-KITTI00_GPS_T0 = 46535.06  # GPS time of KITTI-00 frame 0 (../shared/data/README.md)
+def data_root(root: Path | None = None) -> Path:
+    """The real data: ``root`` if given, else $GPSFUSION_DATA, else the repository's ``data/``."""
+    env = os.environ.get("GPSFUSION_DATA")
+    path = Path(root) if root is not None else Path(env) if env else REPOSITORY_DATA
+    if not path.is_dir():
+        where = "--data" if root is not None else "GPSFUSION_DATA" if env else "the repository's data/"
+        raise InputError(f"{path}: no real-data folder ({where}); a clone has data/, or set GPSFUSION_DATA")
+    return path
+
+
+KITTI00_GPS_T0 = 46535.06  # GPS time of KITTI-00 frame 0 (data/README.md)
 # KITTI-00 was driven in Karlsruhe; its GPS file is in local metres with no published origin, so a
 # nominal one is used to write lat / lon (the fusion converts back to the same local frame).
 KITTI00_ORIGIN = LocalFrame(49.0110, 8.4240, 115.0)
-MAX_TRACK = 5
 
 
 def _data_file(name: str) -> Path:
@@ -58,28 +62,23 @@ def _data_file(name: str) -> Path:
         raise InputError(f"gtsam example data {name!r} not found in the installed gtsam wheel") from None
 
 
-def rigid_fit_2d(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation about z and translation (R, t) minimising ||R src + t - dst|| on x-y (Umeyama,
-    no scale); z is shifted by the mean difference."""
-    a, b = src[:, :2] - src[:, :2].mean(0), dst[:, :2] - dst[:, :2].mean(0)
-    U, _, Vt = np.linalg.svd(b.T @ a)
-    D = np.diag([1.0, np.linalg.det(U @ Vt)])
-    R2 = U @ D @ Vt
-    R = np.eye(3)
-    R[:2, :2] = R2
-    t = np.r_[dst[:, :2].mean(0) - R2 @ src[:, :2].mean(0), (dst[:, 2] - src[:, 2]).mean()]
-    return R, t
+def kitti_trajectory(sequence: str, data: Path | None = None) -> Trajectory:
+    """A KITTI odometry ground truth (``data/kitti/<sequence>.txt``), levelled, body axes."""
+    return read_kitti_poses(data_root(data) / "kitti" / f"{sequence}.txt")
 
 
-def split_tracks(frame: np.ndarray, landmark: np.ndarray, max_length: int = MAX_TRACK) -> np.ndarray:
+def split_tracks(frame: np.ndarray, landmark: np.ndarray, max_length: int = MAX_TRACK_VIEWS,
+                 first_length: np.ndarray | None = None) -> np.ndarray:
     """Track ids for observations (frame, landmark) sorted by (landmark, frame): a landmark's run of
     consecutive frames is one track, cut every ``max_length`` views (Sec. 4.3). Returns -1 for an
-    observation left alone by a cut or a gap."""
+    observation left alone by a cut or a gap. ``first_length[landmark]`` is the length of the first
+    piece of a run that starts at frame 0 (it began before the data did)."""
     track = np.full(len(frame), -1, np.int64)
     next_id = 0
     start = 0
     for i in range(1, len(frame) + 1):
-        if i == len(frame) or landmark[i] != landmark[start] or frame[i] != frame[i - 1] + 1 or i - start == max_length:
+        limit = max_length if first_length is None or frame[start] != 0 else first_length[landmark[start]]
+        if i == len(frame) or landmark[i] != landmark[start] or frame[i] != frame[i - 1] + 1 or i - start == limit:
             if i - start >= 2:
                 track[start:i] = next_id
                 next_id += 1
@@ -87,7 +86,7 @@ def split_tracks(frame: np.ndarray, landmark: np.ndarray, max_length: int = MAX_
     return track
 
 
-def kitti00_scenario(low_cost_gps: bool = False, seed: int = 2011) -> Scenario:
+def kitti00_scenario(low_cost_gps: bool = False, seed: int = 2011, data: Path | None = None) -> Scenario:
     """The gtsam wheel's real KITTI-00 features (frames 0-153, ~112 m), monocular, every image with
     features a keyframe, with the car's GPS/INS fixes (RTK-grade) or those plus the low-cost error model."""
     rows = np.loadtxt(_data_file("VO_stereo_factors00.txt"))
@@ -102,7 +101,7 @@ def kitti00_scenario(low_cost_gps: bool = False, seed: int = 2011) -> Scenario:
     order = np.lexsort((track[keep], frame[keep]))
     n_frames = int(images.max()) + 1
 
-    gt_all = read_kitti_poses(SHARED_DATA / "kitti" / "00.txt")
+    gt_all = kitti_trajectory("00", data)
     gt = Trajectory(gt_all.t[:n_frames], gt_all.positions[:n_frames], gt_all.rotations[:n_frames])
     gps = np.loadtxt(_data_file("KittiGps_converted.txt"), delimiter=",", skiprows=1)
     t_gps = gps[:, 0] - KITTI00_GPS_T0
@@ -110,8 +109,8 @@ def kitti00_scenario(low_cost_gps: bool = False, seed: int = 2011) -> Scenario:
     t_gps, xyz_gps = t_gps[inside], gps[inside, 1:4]
     # express the ground truth in the GPS's local frame (rigid x-y fit; RTK is ~0.5 m from truth)
     fit = t_gps <= gt.t[-1]
-    R, t = rigid_fit_2d(gt.at(t_gps[fit]).positions, xyz_gps[fit])
-    gt = Trajectory(gt.t, gt.positions @ R.T + t, Rotation.from_matrix(R) * gt.rotations)
+    rigid = fit_heading_scale(gt.at(t_gps[fit]).positions, xyz_gps[fit], with_scale=False)
+    gt = Trajectory(gt.t, rigid.apply(gt.positions), Rotation.from_matrix(rigid.R) * gt.rotations)
     residual = np.linalg.norm((gt.at(t_gps[fit]).positions - xyz_gps[fit])[:, :2], axis=1)
     log.info("KITTI-00 GPS/INS vs levelled ground truth after a rigid fit: mean %.2f m, max %.2f m",
              residual.mean(), residual.max())
@@ -125,7 +124,7 @@ def kitti00_scenario(low_cost_gps: bool = False, seed: int = 2011) -> Scenario:
         obs_keyframe=frame[keep][order].astype(np.int32), obs_track=track[keep][order], obs_uv=uv[keep][order],
     )
     return Scenario(
-        camera=Camera(fx, fy, cx, cy, 1241, 376), frame_rate=10.0, origin=KITTI00_ORIGIN,
+        calibration=Calibration(fx, fy, cx, cy), image_size=(1241, 376), frame_rate=10.0, origin=KITTI00_ORIGIN,
         config={"source": "gtsam VO_stereo_factors00.txt (left image), KittiGps_converted.txt",
                 "gps": "low-cost model on top of ground truth" if low_cost_gps else "car GPS/INS (RTK-grade)"},
         seed=seed if low_cost_gps else None, measurements=measurements, groundtruth=gt,
@@ -133,9 +132,9 @@ def kitti00_scenario(low_cost_gps: bool = False, seed: int = 2011) -> Scenario:
     )
 
 
-def comma2k19_reference(root: Path = SHARED_DATA / "comma2k19_example1") -> tuple[Trajectory, LocalFrame, dict]:
+def comma2k19_reference(data: Path | None = None) -> tuple[Trajectory, LocalFrame, dict]:
     """The reference trajectory (local ENU at its first pose) and the phone GPS fixes."""
-    root = Path(root)
+    root = data_root(data) / "comma2k19_example1"
     try:
         frame_t = np.load(root / "global_pose" / "frame_times")
         ecef = np.load(root / "global_pose" / "frame_positions")
@@ -161,25 +160,22 @@ def gps_error(trajectory: Trajectory, origin: LocalFrame, fixes: dict) -> np.nda
     return np.linalg.norm((xyz - ref)[:, :2], axis=1)
 
 
-def comma2k19_scenario(config: SimulationConfig | None = None) -> Scenario:
+def comma2k19_scenario(config: SimulationConfig | None = None, data: Path | None = None) -> Scenario:
     """Measurements simulated along the real comma2k19 trajectory, with the real phone GPS fixes."""
-    trajectory, origin, fixes = comma2k19_reference()
+    trajectory, origin, fixes = comma2k19_reference(data)
     config = replace(config or SimulationConfig(), origin=(origin.lat, origin.lon, origin.alt))
     inside = (fixes["t"] >= trajectory.t[0]) & (fixes["t"] <= trajectory.t[-1])
     xyz = origin.to_local(fixes["lat"][inside], fixes["lon"][inside], fixes["alt"][inside])
     return simulate(config, trajectory=trajectory, gps_fixes=(fixes["t"][inside], xyz))
 
 
-def kitti06_images_scenario(seed: int = 2011, root: Path | None = None, config=None,
+def kitti06_images_scenario(seed: int = 2011, data: Path | None = None, config: FrontEndConfig | None = None,
                             progress=None) -> tuple[Scenario, float]:
-    """The 51 real KITTI-06 images through the image front end (``fusion.frontend``), with their
-    ground truth and a 1 Hz GPS simulated from it by the low-cost model; also returns the front
-    end's images per second."""
-    from fusion.frontend import FrontEndConfig
-
-    from .user_input import frame_times, image_scenario, open_frames, read_calibration
-
-    root = Path(root) if root is not None else SHARED_DATA / "kitti06_images"
+    """The real KITTI-06 images of ``data/kitti06_images`` (51 in the repository; a larger copy takes
+    them all) through the image front end (``fusion.sequence.frontend``), with their ground truth
+    and a 1 Hz GPS simulated from it by the low-cost model; also returns the front end's images per
+    second."""
+    root = data_root(data) / "kitti06_images"
     frames = open_frames(root / "image_l")
     calibration = read_calibration(root / "calib.txt")
     gt = read_kitti_poses(root / "poses.txt")

@@ -16,11 +16,13 @@ from pathlib import Path
 
 import pandas as pd
 
+from fusion.sequence.scenario import write_scenario
+
+from . import program
+from .config import load_toml
 from .reproduce import CONFIGS, ReproduceConfig, plan, run_all, write_csv
-from .runner import METHODS
-from .scenario import write_scenario
+from .runner import METHODS, RunSpec
 from .simulate import SimulationConfig, simulate
-from .tomlfile import load_toml
 
 QUICK = load_toml(CONFIGS / "quick.toml")
 FAULTS = {
@@ -40,6 +42,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args(argv)
+    program.start()
     config = ReproduceConfig(methods=METHODS, k=(40,), sweep=())
     rows = []
     for fault, override in FAULTS.items():
@@ -49,7 +52,7 @@ def main(argv: list[str] | None = None) -> None:
             write_scenario(scenario_dir, simulate(SimulationConfig.from_dict({**QUICK, **override})))
         summaries = run_all(plan(config), scenario_dir, out, args.jobs, None, report=lambda line: None)
         for method in METHODS:
-            s = summaries[f"{method}_k40"]
+            s = summaries[RunSpec(method, 40).name]
             statuses = s["statuses"]
             rows.append({
                 "fault": fault, "method": method,

@@ -19,11 +19,13 @@ scenario seed (its own stream).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .errors import InputError
+from fusion import InputError
+
+from .config import count, dataclass_from_dict, rows_of
 
 
 @dataclass(frozen=True)
@@ -49,50 +51,21 @@ class FaultConfig:
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "faults") -> "FaultConfig":
+        if not isinstance(data, dict):
+            raise InputError(f"{where}: expected a table, got {type(data).__name__}")
         unknown = set(data) - {"gps", "motion"}
         if unknown:
             raise InputError(f"{where}: unknown table(s) {sorted(unknown)}; known: ['gps', 'motion']")
-        return cls(_table(GPSFaults, data.get("gps", {}), f"{where}.gps",
-                          {"dropouts": 2, "jumps": 3}),
-                   _table(MotionFaults, data.get("motion", {}), f"{where}.motion",
-                          {"stops": 2, "few_matches": 3}))
+        gps = dataclass_from_dict(GPSFaults, data.get("gps", {}), f"{where}.gps",
+                                  {"dropouts": rows_of(2), "jumps": rows_of(3), "nan_fixes": count,
+                                   "duplicate_fixes": count, "out_of_order": count})
+        motion = dataclass_from_dict(MotionFaults, data.get("motion", {}), f"{where}.motion",
+                                     {"stops": rows_of(2), "few_matches": rows_of(3)})
+        return cls(gps, motion)
 
     def to_dict(self) -> dict:
-        from dataclasses import asdict
-
         return {k: {kk: [list(x) for x in vv] if isinstance(vv, tuple) else vv for kk, vv in v.items()}
                 for k, v in asdict(self).items()}
-
-
-def _table(cls, data, where, lists):
-    if not isinstance(data, dict):
-        raise InputError(f"{where}: expected a table")
-    known = set(cls.__dataclass_fields__)
-    unknown = set(data) - known
-    if unknown:
-        raise InputError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
-    kwargs = {}
-    for key, value in data.items():
-        if key in lists:
-            if not isinstance(value, list) or not all(
-                    isinstance(v, list) and len(v) == lists[key] and all(_finite(x) for x in v) for v in value):
-                raise InputError(f"{where}.{key}: expected a list of [{lists[key]} numbers]")
-            if any(v[1] < 0 for v in value):
-                raise InputError(f"{where}.{key}: negative duration")
-            kwargs[key] = tuple(tuple(float(x) for x in v) for v in value)
-        elif key == "time_offset":
-            if not _finite(value):
-                raise InputError(f"{where}.{key}: expected a number")
-            kwargs[key] = float(value)
-        else:
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise InputError(f"{where}.{key}: expected a count (integer >= 0)")
-            kwargs[key] = value
-    return cls(**kwargs)
-
-
-def _finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x)
 
 
 def gps_errors_with_faults(faults: GPSFaults, t: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

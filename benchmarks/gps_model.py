@@ -3,8 +3,8 @@
 Error per horizontal axis = first-order Gauss-Markov process (time constant ``tau``, stationary
 standard deviation ``sigma_markov``) + white noise ``sigma_white`` + urban-canyon excursions (smooth
 biases of a few metres over tens of seconds, which give the heavy tail of real errors: the paper's
-maximum is 2.9 times its mean); optional multipath jumps and dropouts (faults). A correlated error is why the paper's fusion could not beat the GPS (Sec. 5.3): white
-noise alone would average out over a window and be far too easy.
+maximum is 2.9 times its mean); optional multipath jumps and dropouts (faults). A correlated error is why the paper's fusion could
+not beat the GPS (Sec. 5.3): white noise alone would average out over a window and be far too easy.
 
 The defaults reproduce the paper's Ublox Antaris 4 (2D error mean 4.28, std 2.34, max 12.2 m):
 over 20 seeds of a 594 s drive, mean 4.29, std 2.27, max 12.7 m; on the default "paper" scenario
@@ -16,6 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+# The GPS error per axis that the baselines (iSAM2, EKF) are told: the stationary error of the
+# default model below, hypot(sigma_markov, sigma_white) = hypot(3.2, 1.0) = 3.353 m, to 0.01 m.
+BASELINE_GPS_SIGMA = 3.35
 
 
 @dataclass(frozen=True)
@@ -34,6 +38,11 @@ class GPSModel:
     jump_duration: tuple[float, float] = (2.0, 8.0)  # s
     dropouts_per_hour: float = 0.0
     dropout_duration: tuple[float, float] = (30.0, 120.0)  # s
+
+    @property
+    def stationary_sigma(self) -> float:
+        """The horizontal error's standard deviation per axis, excursions aside (m)."""
+        return float(np.hypot(self.sigma_markov, self.sigma_white))
 
     def errors(self, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(n, 3) errors at fix times ``t`` (seconds, increasing)."""

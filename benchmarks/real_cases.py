@@ -19,10 +19,11 @@ from pathlib import Path
 
 import pandas as pd
 
-from . import datasets
+from fusion.sequence.scenario import write_scenario
+
+from . import datasets, program
 from .reproduce import write_csv
 from .runner import RunSpec, run
-from .scenario import write_scenario
 
 METHODS = ("sfm", "gps", "uba", "iba", "eba")
 
@@ -31,17 +32,19 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--seed", type=int, default=2011, help="of the simulated low-cost GPS error")
+    parser.add_argument("--data", type=Path, help="the real data (default: $GPSFUSION_DATA, else the repository's data/)")
     args = parser.parse_args(argv)
-    kitti06, fps = datasets.kitti06_images_scenario(seed=args.seed)
+    program.start()
+    kitti06, fps = datasets.kitti06_images_scenario(seed=args.seed, data=args.data)
     print(f"kitti06-images front end: {kitti06.measurements.n_keyframes} keyframes from "
           f"{int(kitti06.measurements.keyframe_frame[-1]) + 1} images, {fps:.1f} images/s")
-    cases = {"kitti06-images": kitti06, "kitti00": datasets.kitti00_scenario(low_cost_gps=False),
-             "kitti00-lowcost": datasets.kitti00_scenario(low_cost_gps=True, seed=args.seed)}
+    cases = {"kitti06-images": kitti06, "kitti00": datasets.kitti00_scenario(low_cost_gps=False, data=args.data),
+             "kitti00-lowcost": datasets.kitti00_scenario(low_cost_gps=True, seed=args.seed, data=args.data)}
     rows = []
     for case, scenario in cases.items():
         write_scenario(args.out / case / "scenario", scenario)
         for method in METHODS:
-            s = run(RunSpec(method), scenario, args.out / case / method)
+            s, _ = run(RunSpec(method), scenario, args.out / case / method)
             gt, gps = s["location_error_gt_m"], s["location_error_gps_m"]
             rows.append({"case": case, "method": method, "m_gt": gt["mean"], "sigma_gt": gt["std"], "max_gt": gt["max"],
                          "m_gps": gps["mean"], "max_gps": gps["max"], "keyframes": s["keyframes"],

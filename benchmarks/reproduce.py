@@ -22,8 +22,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
-from .runner import FUSION_METHODS, RunSpec, _atomic, location_stats, versions
+from fusion import InputError
+
+from .config import dataclass_from_dict, list_of, load_toml
+from .runner import FUSION_METHODS, RunSpec, atomic_write, versions
 
 log = logging.getLogger(__name__)
 
@@ -65,12 +67,8 @@ class ReproduceConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "ReproduceConfig":
-        known = {f for f in cls.__dataclass_fields__}
-        unknown = set(data) - known
-        if unknown:
-            raise InputError(f"reproduce config: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
-        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**kwargs)
+        return dataclass_from_dict(cls, data, "reproduce config",
+                                   {"methods": list_of(str), "k": list_of(int), "sweep": list_of(float)})
 
 
 def plan(config: ReproduceConfig) -> list[RunSpec]:
@@ -87,11 +85,15 @@ def plan(config: ReproduceConfig) -> list[RunSpec]:
 
 
 def _run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
-    """A worker: one run, in its own process (or Dask worker; BLAS pinned by the package import)."""
-    from .runner import run
-    from .scenario import read_scenario
+    """A worker: one run, in its own process or on a Dask worker; returns its summary."""
+    from fusion.sequence.scenario import read_scenario
 
-    return run(RunSpec(**spec_dict), read_scenario(scenario_dir), Path(out_dir))
+    from .program import single_threaded_blas
+    from .runner import run
+
+    single_threaded_blas()
+    summary, _ = run(RunSpec(**spec_dict), read_scenario(scenario_dir), Path(out_dir))
+    return summary
 
 
 def run_all(specs: list[RunSpec], scenario_dir: Path, out: Path, jobs: int, dask_scheduler: str | None,
@@ -142,7 +144,7 @@ def location_row(method: str, summary: dict) -> dict:
 def image_ratio(out: Path, name: str, k: int) -> np.ndarray:
     """e_method^i / e_sfm^i over keyframes (RMS reprojection errors of the fusion window, Sec. 5.2)."""
     method = _keyframes(out, name)["rms_px"].to_numpy()
-    sfm = _keyframes(out, f"sfm_k{k}")["rms_px"].to_numpy()
+    sfm = _keyframes(out, RunSpec("sfm", k).name)["rms_px"].to_numpy()
     ratio = method / sfm
     return ratio[np.isfinite(ratio)]
 
@@ -150,17 +152,17 @@ def image_ratio(out: Path, name: str, k: int) -> np.ndarray:
 def tables(specs: list[RunSpec], summaries: dict[str, dict], out: Path, config: ReproduceConfig) -> dict[str, pd.DataFrame]:
     k_main = config.k[0]
     fusion = [m for m in FUSION_METHODS if m in config.methods]
-    table1 = pd.DataFrame([location_row(m, summaries[f"{m}_k{k_main}"]) for m in config.methods])
+    table1 = pd.DataFrame([location_row(m, summaries[RunSpec(m, k_main).name]) for m in config.methods])
     rows2 = []
     for m in fusion:
         row = {"method": m}
         for k in config.k:
-            r = image_ratio(out, f"{m}_k{k}", k)
+            r = image_ratio(out, RunSpec(m, k).name, k)
             row.update({f"k{k}_m": r.mean(), f"k{k}_sigma": r.std(), f"k{k}_max": r.max()})
         rows2.append(row)
     table2 = pd.DataFrame(rows2)
     k_second = config.k[1] if len(config.k) > 1 else k_main
-    table3 = pd.DataFrame([location_row(m, summaries[f"{m}_k{k_second}"]) for m in fusion])
+    table3 = pd.DataFrame([location_row(m, summaries[RunSpec(m, k_second).name]) for m in fusion])
     rows4 = []
     for spec in specs:
         if spec.weight_scale != 1.0:
@@ -180,7 +182,7 @@ def runs_table(specs: list[RunSpec], summaries: dict[str, dict], scenario_hash: 
     for spec in specs:
         s = summaries[spec.name]
         v = s["versions"]
-        ratio = image_ratio(out, spec.name, spec.k) if spec.method in FUSION_METHODS and f"sfm_k{spec.k}" in names \
+        ratio = image_ratio(out, spec.name, spec.k) if spec.method in FUSION_METHODS and RunSpec("sfm", spec.k).name in names \
             else np.array([np.nan])
         rows.append({
             "run": spec.name, **asdict(spec),
@@ -201,7 +203,7 @@ def _hash(obj) -> str:
 
 
 def write_csv(path: Path, frame: pd.DataFrame) -> None:
-    _atomic(path, lambda p: frame.to_csv(p, index=False, float_format="%.6g"))
+    atomic_write(path, lambda p: frame.to_csv(p, index=False, float_format="%.6g"))
 
 
 # --- figures and report ------------------------------------------------------------------------------
@@ -214,14 +216,14 @@ def figures(out: Path, scenario, config: ReproduceConfig) -> list[str]:
     for fig, k in (("fig3.png", k_main), ("fig4.png", config.k[1] if len(config.k) > 1 else None)):
         if k is None:
             continue
-        curves = {m: _keyframes(out, f"{m}_k{k}")["error_gps_m"].to_numpy() for m in curves_methods}
+        curves = {m: _keyframes(out, RunSpec(m, k).name)["error_gps_m"].to_numpy() for m in curves_methods}
         error_curves(out / fig, curves, f"location error relative to GPS, k = {k} (paper Fig. {fig[3]})")
         written.append(fig)
     gt = scenario.keyframe_groundtruth().positions
-    tracks = {m: _keyframes(out, f"{m}_k{k_main}")[["x", "y", "z"]].to_numpy()
+    tracks = {m: _keyframes(out, RunSpec(m, k_main).name)[["x", "y", "z"]].to_numpy()
               for m in config.methods if m not in ("sfm",)}
     tracks["gt"] = gt
-    top_view(out / "topview.png", {**tracks, "sfm": _keyframes(out, f"sfm_k{k_main}")[["x", "y", "z"]].to_numpy()}
+    top_view(out / "topview.png", {**tracks, "sfm": _keyframes(out, RunSpec("sfm", k_main).name)[["x", "y", "z"]].to_numpy()}
              if "sfm" in config.methods else tracks, title="all methods, whole drive")
     written.append("topview.png")
     # Fig. 2: a local view where the drive turns sharply
@@ -267,8 +269,8 @@ def report_md(out: Path, produced: dict[str, pd.DataFrame], config: ReproduceCon
 def reproduce(out: Path, config: ReproduceConfig, scenario_dir: Path | None, quick: bool, jobs: int,
               dask_scheduler: str | None, report=print) -> list[str]:
     """Everything; returns the list of files written."""
-    from .tomlfile import load_toml
-    from .scenario import read_scenario, write_scenario
+    from fusion.sequence.scenario import read_scenario, write_scenario
+
     from .simulate import SimulationConfig, simulate
     from .summary import scenario_summary
 
@@ -299,32 +301,36 @@ def reproduce(out: Path, config: ReproduceConfig, scenario_dir: Path | None, qui
     written += figures(out, scenario, config)
     wall = time.perf_counter() - t0
     text = report_md(out, produced, config, scenario_summary(scenario), wall)
-    _atomic(out / "report.md", lambda p: p.write_text(text))
+    atomic_write(out / "report.md", lambda p: p.write_text(text))
     written.append("report.md")
     return written
 
 
-REFERENCE = Path(__file__).parent / "reference"
+REFERENCE = Path(__file__).parent / "reference"  # the committed references (read by ``check`` in CI)
 
 
-def update_reference(out: Path, quick: bool) -> Path:
-    """Copy runs.csv and the tables of ``out`` to benchmarks/reference/, with meta.json recording
-    the versions and seeds they came from."""
+def update_reference(out: Path, target: Path, quick: bool) -> Path:
+    """Copy runs.csv and the tables of ``out`` into ``target`` (a checkout's benchmarks/reference, to
+    commit), with meta.json recording the versions and seeds they came from. ``target`` must exist:
+    references are written into a source tree only when asked, never into an installed package."""
     import shutil
 
-    REFERENCE.mkdir(exist_ok=True)
+    target = Path(target)
+    if not target.is_dir():
+        raise InputError(f"{target}: no such reference folder (run from the repository's root, or give "
+                         "--update-reference DIR)")
     for name in ("runs", "table1", "table2", "table3", "table4"):
-        shutil.copyfile(Path(out) / f"{name}.csv", REFERENCE / f"{name}.csv")
+        shutil.copyfile(Path(out) / f"{name}.csv", target / f"{name}.csv")
     runs = pd.read_csv(Path(out) / "runs.csv")
-    from .scenario import read_scenario
+    from fusion.sequence.scenario import read_scenario
 
     scenario_dir = Path(out) / "scenario"
     seed = read_scenario(scenario_dir).seed if scenario_dir.exists() else None
     meta = {"command": f"gpsfusion reproduce {'--quick ' if quick else ''}--out OUT --update-reference",
             "scenario_seed": seed, "run_seeds": sorted(set(int(s) for s in runs["seed"])), "versions": versions(),
             "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS")}
-    (REFERENCE / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
-    return REFERENCE
+    (target / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return target
 
 
 # --- check against reference results ------------------------------------------------------------------
@@ -377,12 +383,12 @@ def claims(runs: pd.DataFrame, k: int = 40) -> list[str]:
       on a long drive (SfM error above 100 m), by more than 3x on a short one;
     - the fusion BAs keep the image error near SfM's (mean ratio e_method / e_sfm below 1.10)."""
     problems = []
-    if f"sfm_k{k}" not in runs.index:
+    if RunSpec("sfm", k).name not in runs.index:
         return problems
-    sfm = runs.at[f"sfm_k{k}", "m_gt"]
+    sfm = runs.at[RunSpec("sfm", k).name, "m_gt"]
     factor = 10.0 if sfm > 100.0 else 3.0
     for m in FUSION_METHODS:
-        name = f"{m}_k{k}"
+        name = RunSpec(m, k).name
         if name not in runs.index:
             continue
         if not runs.at[name, "m_gt"] * factor < sfm:

@@ -8,13 +8,15 @@ than 5 keyframes are split (Sec. 4.3); a small fraction of matches are gross out
 
 What the SfM gets is only what a camera gives: keyframe times and 2D measurements with track ids.
 Ground truth (poses at 10 Hz, 3D points, outlier flags) is stored apart, for evaluation.
-Every random draw comes from one ``numpy.random.Generator`` seeded by ``config.seed``.
+Every random draw comes from ``numpy.random.Generator``s seeded by ``config.seed``: one independent
+stream per component (motion, scene, camera, tracks, GPS, faults; ``SeedSequence.spawn``), so that
+changing one component leaves the others' draws as they were.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,13 +24,15 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from factors.projection import Calibration
-from fusion.geodesy import LocalFrame
+from fusion import InputError
+from fusion.sequence.geodesy import LocalFrame
+from fusion.sequence.scenario import Measurements, Scenario, Truth
+from fusion.sequence.sfm import MAX_TRACK_VIEWS
+from fusion.sequence.trajectory import Trajectory
 
-from .errors import InputError
+from .config import dataclass_from_dict, finite_number
 from .faults import FaultConfig, corrupt_log, gps_errors_with_faults
 from .gps_model import GPSModel, simulate_gps
-from .scenario import Camera, Measurements, Scenario, Truth
-from .trajectory import R_BODY_CAMERA, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +62,10 @@ class CameraConfig:
     frame_rate: float = 25.0
     height_above_ground: float = 1.5  # m; the local frame's origin is the first camera position
     vibration_deg: float = 0.3  # std of the smooth pitch / roll of the car body at full speed
+
+    @property
+    def calibration(self) -> Calibration:
+        return Calibration(self.fx, self.fy, self.cx, self.cy)
 
 
 @dataclass(frozen=True)
@@ -99,7 +107,7 @@ class KeyframeConfig:
     min_matches: int = 200  # ... unless the matches fall below this (tracking about to be lost)
     grid: tuple[int, int] = (8, 5)  # detector buckets (columns, rows)
     per_cell: int = 41  # corners kept per bucket
-    max_track: int = 5  # Sec. 4.3
+    max_track: int = MAX_TRACK_VIEWS  # Sec. 4.3
 
 
 @dataclass(frozen=True)
@@ -125,48 +133,12 @@ class SimulationConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "SimulationConfig":
         """Defaults overridden by ``data`` (a parsed TOML config); unknown keys are errors."""
-        return _from_dict(cls, data, "config")
+        return dataclass_from_dict(cls, data, "config", {"faults": FaultConfig.from_dict})
 
     def to_dict(self) -> dict:
         out = _plain(asdict(self))
         out["faults"] = self.faults.to_dict()
         return out
-
-
-def _from_dict(cls, data: dict, where: str):
-    if not isinstance(data, dict):
-        raise InputError(f"{where}: expected a table, got {type(data).__name__}")
-    known = {f.name: f for f in fields(cls)}
-    unknown = set(data) - set(known)
-    if unknown:
-        raise InputError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
-    kwargs = {}
-    default = cls()
-    for name, value in data.items():
-        current = getattr(default, name)
-        if isinstance(current, FaultConfig):
-            kwargs[name] = FaultConfig.from_dict(value, f"{where}.{name}")
-        elif is_dataclass(current):
-            kwargs[name] = _from_dict(type(current), value, f"{where}.{name}")
-        elif isinstance(current, tuple):
-            if not isinstance(value, (list, tuple)) or len(value) != len(current):
-                raise InputError(f"{where}.{name}: expected {len(current)} numbers, got {value!r}")
-            kwargs[name] = tuple(_number(v, f"{where}.{name}") for v in value)
-        elif isinstance(current, bool):
-            if not isinstance(value, bool):
-                raise InputError(f"{where}.{name}: expected true or false, got {value!r}")
-            kwargs[name] = value
-        elif isinstance(current, (int, float)):
-            kwargs[name] = type(current)(_number(value, f"{where}.{name}"))
-        else:
-            kwargs[name] = value
-    return cls(**kwargs)
-
-
-def _number(value, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise InputError(f"{where}: expected a finite number, got {value!r}")
-    return value
 
 
 def _plain(value):
@@ -203,7 +175,7 @@ def route_path(route: list, step: float = 0.05) -> tuple[np.ndarray, np.ndarray,
     for n, piece in enumerate(route):
         if not isinstance(piece, (list, tuple)) or not piece:
             raise InputError(f"route[{n}]: expected [kind, numbers...], got {piece!r}")
-        kind, args = piece[0], [_number(a, f"route[{n}]") for a in piece[1:]]
+        kind, args = piece[0], [finite_number(a, f"route[{n}]") for a in piece[1:]]
         if kind == "straight" and len(args) == 1 and args[0] > 0:
             count = max(1, int(round(args[0] / step)))
             for _ in range(count):
@@ -428,7 +400,6 @@ class Camera3D:
         self.R = trajectory.camera_rotations
         self.C = trajectory.positions
         self.rng = rng
-        self.calibration = Calibration(config.camera.fx, config.camera.fy, config.camera.cx, config.camera.cy)
         p = trajectory.positions
         self.s_frame = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))]
         self._vehicles = self._make_vehicles()
@@ -665,7 +636,7 @@ def simulate(config: SimulationConfig, trajectory: Trajectory | None = None, gps
     )
     keyframe_poses = trajectory.at(measurements.keyframe_time)
     return Scenario(
-        camera=Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), frame_rate=cam.frame_rate,
+        calibration=cam.calibration, image_size=(cam.width, cam.height), frame_rate=cam.frame_rate,
         origin=frame, config=config.to_dict(), seed=config.seed, measurements=measurements,
         groundtruth=ground_truth, gps_t=gps_t, gps_lat=lat, gps_lon=lon, gps_alt=alt,
         truth=Truth(truth_points, outlier, keyframe_poses.positions, keyframe_poses.rotations.as_quat()),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scenario import Scenario
+from fusion.sequence.scenario import Scenario
 
 
 def gps_errors(scenario: Scenario) -> np.ndarray:

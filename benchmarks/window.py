@@ -15,20 +15,16 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from factors.projection import Calibration, ProjectionFactors
-from fusion.models import ProjectionModel, ProjectionState
-from fusion.problem import FusionProblem
-from fusion.strategies import bundle_adjust
+from fusion import FusionProblem
+from fusion.sequence.sfm import MAX_TRACK_VIEWS, triangulation_angle
+from fusion.solver import bundle_adjust
+from fusion.solver.models import ProjectionModel, ProjectionState
+
+from .datasets import split_tracks
 
 CAMERA = Calibration(fx=350.0, fy=350.0, cx=320.0, cy=176.0)
 WIDTH, HEIGHT = 640, 352
-MAX_TRACK = 5
-MIN_ANGLE = np.radians(2.0)  # minimum triangulation angle of a track
-
-
-def triangulation_angle(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    """Angle (rad) between the rays from camera centres a and b to a point."""
-    u, v = point - a, point - b
-    return float(np.arccos(np.clip(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)), -1.0, 1.0)))
+MIN_ANGLE_DEG = 2.0  # minimum triangulation angle of a track
 
 
 def look_rotation(forward: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
@@ -39,31 +35,24 @@ def look_rotation(forward: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0]
     return np.column_stack([x, np.cross(z, x), z])
 
 
-def split_tracks(visible: np.ndarray, rng: np.random.Generator | None = None,
-                 max_length: int = MAX_TRACK) -> list[tuple[int, np.ndarray]]:
-    """Runs of consecutive visible keyframes of each point, cut into tracks of <= max_length views
-    (Sec. 4.3); ``visible`` is (n_points, n_keyframes) bool. Returns (point, keyframe indices).
-
-    A run that starts at the first keyframe began before it: with ``rng``, its first piece gets a
-    random length, so that the cuts of such points do not all fall on the same keyframes."""
-    tracks = []
-    for j, row in enumerate(visible):
-        idx = np.flatnonzero(row)
-        if len(idx) < 2:
-            continue
-        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
-            first = max_length
-            if rng is not None and run[0] == 0:
-                first = int(rng.integers(1, max_length + 1))
-            cuts = list(range(first, len(run), max_length))
-            for piece in np.split(run, cuts):
-                if len(piece) >= 2:
-                    tracks.append((j, piece))
-    return tracks
+def window_tracks(visible: np.ndarray, rng: np.random.Generator) -> list[tuple[int, np.ndarray]]:
+    """The tracks of points seen in the window's keyframes: runs of consecutive visible keyframes,
+    cut every ``MAX_TRACK_VIEWS`` views (Sec. 4.3); ``visible`` is (n_points, n_keyframes) bool.
+    Returns (point, keyframe indices) per track. A run that starts at the first keyframe began
+    before it: its first piece gets a random length, so that the cuts of such points do not all
+    fall on the same keyframes."""
+    points, frames = np.nonzero(visible)  # sorted by (point, keyframe)
+    first_length = np.full(len(visible), MAX_TRACK_VIEWS)
+    for j in np.flatnonzero(visible[:, 0] & (visible.sum(axis=1) >= 2)):
+        first_length[j] = int(rng.integers(1, MAX_TRACK_VIEWS + 1))
+    track = split_tracks(frames, points, MAX_TRACK_VIEWS, first_length)
+    keep = track >= 0
+    bounds = np.flatnonzero(np.diff(track[keep])) + 1
+    return [(int(p[0]), f) for p, f in zip(np.split(points[keep], bounds), np.split(frames[keep], bounds))]
 
 
 @dataclass(frozen=True)
-class Window:
+class SyntheticWindow:
     """A fusion window: its problem and the ground truth it came from."""
 
     problem: FusionProblem
@@ -85,7 +74,7 @@ def make_window(
     pixel_sigma: float = 1.0,
     gps_offset: float = 3.0,
     gps_keys: int = 1,
-) -> Window:
+) -> SyntheticWindow:
     """A straight-street window of k free keyframes after ``n_fixed`` fixed ones.
 
     GPS positions are the true positions of the ``gps_keys`` newest cameras plus one horizontal error
@@ -113,9 +102,9 @@ def make_window(
     v = CAMERA.fy * q[..., 1] / np.where(z > 0, z, 1) + CAMERA.cy
     visible = (z > 1.0) & (z < 60.0) & (u >= 0) & (u < WIDTH) & (v >= 0) & (v < HEIGHT)
     # keep well-conditioned tracks only: points near the focus of expansion, seen under a small
-    # triangulation angle, run off to infinity under LM (design.md Sec. 5)
-    tracks = [(j, views) for j, views in split_tracks(visible, rng)
-              if triangulation_angle(points[j], centers[views[0]], centers[views[-1]]) > MIN_ANGLE]
+    # triangulation angle, run off to infinity under LM (docs/facts.md)
+    tracks = [(j, views) for j, views in window_tracks(visible, rng)
+              if triangulation_angle(points[j], centers[views[0]], centers[views[-1]]) > MIN_ANGLE_DEG]
 
     pose_keys, point_keys, measured, track_points = [], [], [], []
     for tid, (j, views) in enumerate(tracks):
@@ -146,5 +135,5 @@ def make_window(
     heading = rng.uniform(0, 2 * np.pi)
     offset = gps_offset * np.array([np.cos(heading), np.sin(heading), 0.0])
     gps = {int(camera_keys[c]): centers[c] + offset for c in range(n - gps_keys, n)}
-    problem = FusionProblem.from_factors(factors, camera_keys, x_star, track_keys, gps, fixed)
-    return Window(problem, truth, camera_keys, track_keys)
+    problem = FusionProblem.from_model(model, x_star, gps)
+    return SyntheticWindow(problem, truth, camera_keys, track_keys)

@@ -19,6 +19,7 @@ import numpy as np
 from factors import gps_factor
 from fusion import EBA, IBA, UBA
 
+from . import program
 from .window import make_window
 
 
@@ -38,12 +39,12 @@ def gtsam_uba_optimizer(problem, beta: float, iterations: int):
     for key, xyz in problem.gps.items():
         graph.add(gps_factor(key, xyz, beta))
     for key in problem.fixed:
-        graph.add(gtsam.NonlinearEqualityPose3(key, problem.values.atPose3(key)))
+        graph.add(gtsam.NonlinearEqualityPose3(key, problem.x_star_values.atPose3(key)))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
     params.setlambdaInitial(1e-3)
     params.setDiagonalDamping(True)
-    values = problem.values
+    values = problem.x_star_values
 
     def run():
         return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
@@ -57,6 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--seed", type=int, default=2011)
     args = parser.parse_args(argv)
+    program.start()
 
     window = make_window(np.random.default_rng(args.seed), k=args.k)
     problem = window.problem
@@ -69,14 +71,14 @@ def main(argv: list[str] | None = None) -> None:
     uba_beta = None
     for strategy in (UBA(), IBA(), EBA()):
         result = strategy.refine(problem)
-        uba_beta = result.weight if strategy.name == "uba" else uba_beta
+        uba_beta = result.beta if strategy.name == "uba" else uba_beta
         t = median_time(lambda: strategy.refine(problem), args.repeats)
         rows.append((strategy.name, t, result))
     t_gtsam = median_time(gtsam_uba_optimizer(problem, uba_beta, 4), max(3, args.repeats // 3))
 
     print(f"{'method':<28}{'median s':>10}{'vs GTSAM LM':>14}{'e/e*':>9}{'|c| m':>8}")
     for name, t, result in rows:
-        print(f"{name + '.refine':<28}{t:>10.4f}{t_gtsam / t:>13.1f}x{result.e_final / result.e_start:>9.4f}"
+        print(f"{name + '.refine':<28}{t:>10.4f}{t_gtsam / t:>13.1f}x{result.e_final / result.e_star:>9.4f}"
               f"{result.gps_distance_final:>8.2f}")
     print(f"{'gtsam LM (4 it., UBA cost)':<28}{t_gtsam:>10.4f}{1.0:>13.1f}x")
 

@@ -1,6 +1,7 @@
-"""GTSAM-facing cost terms: reprojection factors as arrays, and the GPS terms of UBA, IBA and EBA."""
+"""GTSAM-facing factors: the reprojection factors as arrays (a compiled form of GTSAM's
+``GenericProjectionFactorCal3_S2``, convertible both ways) and UBA's GPS term as a ``gtsam.GPSFactor``."""
 
-from .position import Barrier, GPSPrior, PositionConstraint, gps_factor
+from .gps import gps_factor
 from .projection import Calibration, ProjectionFactors
 
-__all__ = ["Barrier", "Calibration", "GPSPrior", "PositionConstraint", "ProjectionFactors", "gps_factor"]
+__all__ = ["Calibration", "ProjectionFactors", "gps_factor"]

@@ -1,6 +1,6 @@
 """Pinhole reprojection factors as arrays: GTSAM's ``GenericProjectionFactorCal3_S2``, vectorised.
 
-One LM iteration over 24k Python-side factors would cost seconds (design.md Sec. 5), and GTSAM's own
+One LM iteration over 24k Python-side factors would cost seconds (docs/facts.md), and GTSAM's own
 ``linearize`` + ``sparseJacobian_`` + scatter costs ~50 ms per window. Vectorised numpy still makes
 ~50 passes over the observations (~30 ms at k = 40); the loops below, compiled by numba, make one
 (~2 ms), and accumulate the normal equations in the same pass. ``tests/test_projection.py`` checks that residuals and
@@ -11,7 +11,7 @@ residual is ``project(point) - measured`` divided by the pixel sigma. Points beh
 GTSAM's cheirality value ``(2 fx, 2 fx) / sigma`` and zero Jacobians.
 
 Jacobians are taken in the *world-translation chart* of a pose, ``(R, t) + (w, u) = (R Exp(w), t + u)``,
-so that a camera position is exactly linear in the unknowns (design.md Sec. 4; paper Eq. 8, C1 = I).
+so that a camera position is exactly linear in the unknowns (docs/conventions.md; paper Eq. 8, C1 = I).
 GTSAM's Expmap chart moves the translation by ``R v`` instead: the two differ by ``u = R v``.
 """
 
@@ -26,13 +26,21 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Calibration:
-    """Pinhole intrinsics of GTSAM's ``Cal3_S2`` (pixels)."""
+    """A camera's intrinsics: the pinhole of GTSAM's ``Cal3_S2`` (pixels), and the lens distortion
+    (OpenCV k1, k2, p1, p2[, k3...]) that an image front end removes before anything is projected:
+    the factors, the SfM and the scenario format work on undistorted pixels."""
 
     fx: float
     fy: float
     cx: float
     cy: float
     skew: float = 0.0
+    distortion: tuple[float, ...] = ()
+
+    @property
+    def undistorted(self) -> "Calibration":
+        """The pinhole alone (what the reprojection factors see once the pixels are undistorted)."""
+        return Calibration(self.fx, self.fy, self.cx, self.cy, self.skew)
 
     @classmethod
     def from_gtsam(cls, cal: gtsam.Cal3_S2) -> "Calibration":
@@ -64,14 +72,11 @@ class ProjectionFactors:
             raise ValueError("ProjectionFactors arrays must have shapes (m,), (m,), (m, 2), (m,)")
         if not np.all(np.isfinite(self.measured)) or not np.all(self.sigma > 0):
             raise ValueError("ProjectionFactors need finite measurements and positive sigmas")
+        if any(self.calibration.distortion):
+            raise ValueError("ProjectionFactors take undistorted pixels: pass calibration.undistorted")
 
     def __len__(self) -> int:
         return len(self.pose_keys)
-
-    def take(self, index: np.ndarray) -> "ProjectionFactors":
-        """The factors selected (or reordered) by ``index``."""
-        return ProjectionFactors(self.pose_keys[index], self.point_keys[index], self.measured[index],
-                                 self.sigma[index], self.calibration)
 
     # --- evaluation (compiled kernels below) ------------------------------------------------------
     def _args(self) -> tuple:

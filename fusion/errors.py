@@ -11,3 +11,7 @@ class InvalidProblemError(FusionError, ValueError):
 
 class SingularSystemError(FusionError, ArithmeticError):
     """A damped normal-equation system is not positive definite (degenerate geometry)."""
+
+
+class InputError(FusionError, ValueError):
+    """A user's file, directory or option is unusable; the message names it and the problem, in one line."""

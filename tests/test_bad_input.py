@@ -9,11 +9,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from benchmarks.cli import main
-from benchmarks.errors import InputError
-from benchmarks.scenario import read_gps_csv, read_scenario, write_scenario
 from benchmarks.simulate import SimulationConfig, simulate
-from benchmarks.trajectory import read_kitti_poses, read_tum
-from benchmarks.user_input import read_calibration, read_gps_log
+from fusion import InputError
+from fusion.sequence.inputs import read_calibration, read_gps_log
+from fusion.sequence.scenario import read_gps_csv, read_scenario, write_scenario
+from fusion.sequence.trajectory import read_kitti_poses, read_tum
 
 JUNK = bytes(range(256)) * 4
 TUM_CORPUS = {
@@ -150,6 +150,32 @@ def test_bad_frames(good_calib_and_gps, tmp_path, capsys):
     one_line_error(capsys, _images_argv(junk, calib, gps, tmp_path / "o"), "000000.png: unreadable image")
 
 
+def test_a_frame_of_another_size(frames_dir, good_calib_and_gps, tmp_path, capsys):
+    import cv2
+
+    mixed = tmp_path / "mixed"
+    shutil.copytree(frames_dir, mixed)
+    cv2.imwrite(str(mixed / "000001.png"), np.zeros((20, 60), np.uint8))
+    calib, gps = good_calib_and_gps
+    line = one_line_error(capsys, _images_argv(mixed, calib, gps, tmp_path / "o"), "image 1 is 60x20")
+    assert "64x48" in line
+
+
+def test_a_principal_point_outside_the_image(frames_dir, good_calib_and_gps, tmp_path, capsys):
+    calib = tmp_path / "far.toml"
+    calib.write_text("fx = 50\nfy = 50\ncx = 99999\ncy = 24\n")
+    one_line_error(capsys, _images_argv(frames_dir, calib, good_calib_and_gps[1], tmp_path / "o"),
+                   "principal point (99999, 24) lies outside the 64x48 images")
+
+
+@pytest.mark.parametrize("fps", ["-5", "0"])
+def test_a_frame_rate_that_is_not_positive(frames_dir, good_calib_and_gps, tmp_path, capsys, fps):
+    calib, gps = good_calib_and_gps
+    argv = _images_argv(frames_dir, calib, gps, tmp_path / "o")
+    argv[argv.index("--fps") + 1] = fps
+    one_line_error(capsys, argv, "the frame rate must be positive")
+
+
 @pytest.fixture(scope="module")
 def scenario_dir(tmp_path_factory):
     directory = tmp_path_factory.mktemp("good")
@@ -193,13 +219,6 @@ def test_gps_log_outside_the_drive(scenario_dir, tmp_path, capsys):
                    "no fix inside")
 
 
-def test_corpus_size():
-    n = (len(TUM_CORPUS) + len(GPS_CORPUS) + len(CONFIG_CORPUS) + len(FAULTS_CORPUS) + len(KITTI_CORPUS)
-         + sum(len(v) for v in SCENARIO_CORPUS.values()) + 3 + len(CALIBRATION_CORPUS) + len(USER_GPS_CORPUS) + 3)
-    print(f"bad inputs tried: {n}")
-    assert n >= 40
-
-
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.binary(max_size=400) | st.text(alphabet="0123456789 .,-e+\nnaif", max_size=400).map(str.encode)
        | st.text(alphabet="$GPRMCGA,*0123456789.NSEW\n", max_size=300).map(str.encode)
@@ -217,26 +236,34 @@ def test_loaders_only_raise_input_errors(tmp_path, data):
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
-def test_interrupted_run_leaves_a_consistent_resumable_directory(scenario_dir, tmp_path, sig):
+def test_interrupted_run_leaves_a_consistent_resumable_directory(scenario_dir, tmp_path, capsys, monkeypatch, sig):
+    """A real signal, sent to this process once the run is 5 keyframes in (deterministic): the run
+    stops between two keyframes, exit 130, nothing written; the same command then completes."""
+    import os
     import signal
-    import subprocess
-    import sys
-    import time
+
+    import fusion.sequence.run as sequence_run
+
+    real_keyframes = sequence_run.keyframes
+
+    def signalling(scenario, gps):
+        for kf in real_keyframes(scenario, gps):
+            if kf.index == 5:
+                os.kill(os.getpid(), getattr(signal, sig))
+            yield kf
 
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "benchmarks.cli", "run", "--scenario", str(scenario_dir), "--method", "eba",
-           "--out", str(out)]
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while not out.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)  # the run has started once its directory exists
-    time.sleep(0.5)
-    proc.send_signal(getattr(signal, sig))
-    _, err = proc.communicate(timeout=60)
-    if proc.returncode == 0:  # finished before the signal: nothing to check but completeness
-        assert (out / "summary.json").exists()
-        return
-    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
-    assert not (out / "summary.json").exists() and not list(out.glob("*.tmp*")) if out.exists() else True
-    assert subprocess.run(cmd, capture_output=True).returncode == 0  # and it resumes
+    argv = ["run", "--scenario", str(scenario_dir), "--method", "eba", "--out", str(out)]
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        monkeypatch.setattr(sequence_run, "keyframes", signalling)
+        assert main(argv) == 130
+        err = capsys.readouterr().err
+        assert "interrupted" in err and "Traceback" not in err
+        assert not (out / "summary.json").exists() and not list(out.glob("*.tmp*"))
+        monkeypatch.setattr(sequence_run, "keyframes", real_keyframes)
+        assert main(argv) == 0  # and it resumes
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
     assert (out / "summary.json").exists()

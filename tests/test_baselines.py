@@ -5,9 +5,10 @@ import pytest
 
 from baselines.ekf import EKFEstimator, _rz
 from baselines.isam2 import ISAM2Estimator
-from benchmarks.runner import gps_at_keyframes, keyframes
+from benchmarks.gps_model import BASELINE_GPS_SIGMA, GPSModel
 from benchmarks.simulate import SimulationConfig, simulate
-from fusion.pipeline import Keyframe, PipelineConfig
+from fusion.sequence.pipeline import Keyframe, PipelineConfig
+from fusion.sequence.run import gps_at_keyframes, keyframes
 
 PERFECT = {"route": [["straight", 100], ["turn", 90, 10], ["straight", 80]], "scene": {"vehicles": 0},
            "gps": {"sigma_markov": 0.0, "sigma_white": 0.05, "excursions_per_hour": 0.0}}
@@ -19,8 +20,7 @@ def perfect():
 
 
 def feed(estimator, scenario, gps_off_after=None):
-    gps, _ = gps_at_keyframes(scenario)
-    for kf in keyframes(scenario, gps):
+    for kf in keyframes(scenario, gps_at_keyframes(scenario).xyz):
         if gps_off_after is not None and kf.index > gps_off_after:
             kf = Keyframe(kf.index, kf.time, kf.tracks, kf.uv, None)
         estimator.add_keyframe(kf)
@@ -29,7 +29,7 @@ def feed(estimator, scenario, gps_off_after=None):
 
 @pytest.mark.parametrize("cls", [EKFEstimator, ISAM2Estimator], ids=["ekf", "isam2"])
 def test_perfect_gps_and_tiny_sigma_track_ground_truth(perfect, cls):
-    estimator = cls(perfect.camera.calibration, PipelineConfig(k=20), gps_sigma=0.1)
+    estimator = cls(perfect.calibration, 0.1, PipelineConfig(k=20))
     positions = feed(estimator, perfect)
     truth = perfect.keyframe_groundtruth().positions
     err = np.linalg.norm(positions - truth, axis=1)
@@ -39,11 +39,10 @@ def test_perfect_gps_and_tiny_sigma_track_ground_truth(perfect, cls):
 
 
 def test_ekf_without_gps_follows_the_sfm_motion(perfect):
-    estimator = EKFEstimator(perfect.camera.calibration, PipelineConfig(k=20))
+    estimator = EKFEstimator(perfect.calibration, BASELINE_GPS_SIGMA, PipelineConfig(k=20))
     positions = feed(estimator, perfect, gps_off_after=40)
     sfm = estimator.front.positions()
     # no update after keyframe 40: the filter integrates the SfM motion, rotated and scaled by its
-    # (now frozen) heading and scale corrections
     # (now frozen) heading and scale corrections. The SfM's local BA later refines the positions it
     # gave at the time, so the comparison is on the stretch's shape, to 5 % of its length.
     psi, log_scale = estimator.filter.x[3], estimator.filter.x[4]
@@ -62,3 +61,15 @@ def test_isam2_recovery_reads_the_point_gtsam_names():
                "7782220156096233990 (Symbol: l16902).\nThrown when a linear system is ill-posed.")
     assert _named_points(RuntimeError(message)) == {16902}
     assert _named_points(RuntimeError("near variable 8646911284551352320 (Symbol: x0).")) == set()
+
+
+def test_the_baselines_gps_sigma_is_the_gps_models_stationary_error():
+    assert abs(BASELINE_GPS_SIGMA - GPSModel().stationary_sigma) < 0.01
+
+
+def test_ekf_starts_with_the_gps_sigma_it_is_given(perfect):
+    """Its initial position covariance is the GPS's (sigma^2 per axis), whatever sigma it is given."""
+    for sigma in (0.5, 7.0):
+        estimator = EKFEstimator(perfect.calibration, sigma, PipelineConfig(k=20))
+        estimator._init(np.zeros(3))
+        np.testing.assert_allclose(np.diag(estimator.filter.P)[:3], sigma**2)

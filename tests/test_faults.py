@@ -7,7 +7,7 @@ import pytest
 
 from benchmarks.runner import METHODS, RunSpec, run
 from benchmarks.simulate import SimulationConfig, simulate
-from benchmarks.trajectory import read_tum
+from fusion.sequence.trajectory import read_tum
 
 # ~5 s of driving, a 25 s stop inside a 30 s GPS dropout, a turn in place (2 m radius), a 40 m
 # multipath jump, a stretch with few matches, and bad rows in the GPS log
@@ -26,9 +26,10 @@ FAULTY_DRIVE = {
 def faulty_runs(tmp_path_factory):
     scenario = simulate(SimulationConfig.from_dict(FAULTY_DRIVE))
     out = tmp_path_factory.mktemp("faults")
-    return scenario, {m: (run(RunSpec(m), scenario, out / m), out / m) for m in METHODS}
+    return scenario, {m: (run(RunSpec(m), scenario, out / m)[0], out / m) for m in METHODS}
 
 
+@pytest.mark.slow
 def test_every_method_finishes_with_finite_positions(faulty_runs):
     scenario, runs = faulty_runs
     n = scenario.measurements.n_keyframes
@@ -39,6 +40,7 @@ def test_every_method_finishes_with_finite_positions(faulty_runs):
         assert summary["gps_dropped_nan"] == 3 and summary["gps_dropped_duplicate"] == 3, method
 
 
+@pytest.mark.slow
 def test_fusion_says_what_happened(faulty_runs):
     """Statuses, not accuracy: registered on 5 s of GPS, then 30 s without it, this drive is harder
     than the windowed BAs can recover from (their errors under each fault are measured by
@@ -50,9 +52,9 @@ def test_fusion_says_what_happened(faulty_runs):
         t = rows["t"].to_numpy()
         in_dropout = (t > 7.0) & (t < 35.0)  # inside the dropout (interpolation is refused there)
         assert in_dropout.any() and set(rows["status"][in_dropout]) <= {"no-gps", "sfm", "failed",
-                                                                         "pose-predicted", "fusion-failed"}, method
+                                                                         "fusion-failed"}, method
         jump = (t > 43.5) & (t < 45.5)
         assert (rows["status"][jump] == "gps-outlier").sum() >= 1, method  # gated, counted
         assert summary["statuses"].get("gps-outlier", 0) >= 1
         # a step is accepted only with e < e_t: accepted keyframes are fused, the others are not
-        assert (rows["accepted"] == rows["status"].str.startswith("fused")).all(), method
+        assert (rows["accepted"] == (rows["status"] == "fused")).all(), method

@@ -12,16 +12,20 @@ import pandas as pd
 import pytest
 
 from benchmarks.cli import main
-from benchmarks.datasets import SHARED_DATA
-from benchmarks.errors import InputError
-from benchmarks.trajectory import read_kitti_poses, read_tum
-from benchmarks.user_input import open_frames, read_calibration, read_gps_log
-from fusion.frontend import FrontEnd, FrontEndConfig, FrontEndError
-from fusion.geodesy import LocalFrame
+from benchmarks.datasets import data_root
+from factors import Calibration
+from fusion import InputError
+from fusion.sequence.frontend import FrontEnd, FrontEndConfig, FrontEndError
+from fusion.sequence.geodesy import LocalFrame
+from fusion.sequence.inputs import open_frames, read_calibration, read_gps_log
+from fusion.sequence.trajectory import read_kitti_poses, read_tum
 
-KITTI06 = SHARED_DATA / "kitti06_images"
-needs_kitti06 = pytest.mark.skipif(not (KITTI06 / "image_l").is_dir(), reason="shared KITTI-06 images absent")
+KITTI06 = data_root() / "kitti06_images"
 K_KITTI = np.array([[707.0912, 0, 601.8873], [0, 707.0912, 183.1104], [0, 0, 1]])
+
+
+def pinhole(K: np.ndarray) -> Calibration:
+    return Calibration(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
 
 
 def epipolar_px(tracks, R, c, K) -> list[np.ndarray]:
@@ -79,7 +83,7 @@ def render_corridor(n: int = 14, step: float = 0.25, size=(320, 240), f: float =
 
 def test_rendered_sequence_matches_follow_the_true_geometry():
     images, K, R, c = render_corridor()
-    tracks = FrontEnd(K, config=FrontEndConfig(min_matches=150, search_radius=40)).add_all(images)
+    tracks = FrontEnd(pinhole(K), config=FrontEndConfig(min_matches=150, search_radius=40)).add_all(images)
     kf = tracks.keyframe_frame
     assert 3 <= len(kf) < len(images)  # keyframes by match count: fewer than the frames
     errors = np.concatenate(epipolar_px(tracks, R[kf], c[kf], K))
@@ -94,7 +98,7 @@ def test_rendered_sequence_matches_follow_the_true_geometry():
 def test_a_still_camera_gives_a_clear_error():
     images, K, _, _ = render_corridor(n=2)
     with pytest.raises(FrontEndError, match="camera must move"):
-        FrontEnd(K).add_all([images[0]] * 6)
+        FrontEnd(pinhole(K)).add_all([images[0]] * 6)
 
 
 def test_a_video_file_is_read_like_a_directory(tmp_path):
@@ -111,13 +115,12 @@ def test_a_video_file_is_read_like_a_directory(tmp_path):
 
 
 # --- real KITTI-06 frames ------------------------------------------------------------------------
-@needs_kitti06
 def test_real_kitti_frames_give_the_ground_truth_relative_motion():
     """The relative pose of consecutive keyframes from the matches (essential matrix) against the
     KITTI ground truth. KITTI's poses are not pixel-exact over 0.3 s: OpenCV's own LK tracker on the
     same frames disagrees with them by 0.2-0.4 degrees in rotation too, hence the tolerances."""
     files = sorted((KITTI06 / "image_l").glob("*.png"))[:8]
-    tracks = FrontEnd(K_KITTI).add_all(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files)
+    tracks = FrontEnd(pinhole(K_KITTI)).add_all(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files)
     P = np.loadtxt(KITTI06 / "poses.txt").reshape(-1, 3, 4)[tracks.keyframe_frame]
     assert len(tracks.keyframe_frame) >= 3
     for j in range(len(tracks.keyframe_frame) - 1):
@@ -139,7 +142,7 @@ def test_calibration_files(tmp_path):
     good = tmp_path / "cam.toml"
     good.write_text("fx = 700\nfy = 701\ncx = 600\ncy = 180\ndistortion = [-0.1, 0.01, 0, 0]\n")
     cal = read_calibration(good)
-    assert cal.K[1, 1] == 701 and cal.distortion == (-0.1, 0.01, 0.0, 0.0)
+    assert cal.matrix()[1, 1] == 701 and cal.distortion == (-0.1, 0.01, 0.0, 0.0)
     if KITTI06.is_dir():
         assert read_calibration(KITTI06 / "calib.txt").fx == pytest.approx(707.0912)
     missing = tmp_path / "missing.toml"
@@ -205,7 +208,6 @@ def test_nmea_and_gpx_logs_give_the_same_fixes(tmp_path):
         read_gps_log(nmea, "gpx")
 
 
-@needs_kitti06
 def test_run_on_user_images_end_to_end(tmp_path, capsys):
     images = tmp_path / "frames"
     images.mkdir()

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from factors import Barrier
+from fusion.solver.costs import Barrier
 from fusion import IBA
-from fusion.normal import Step
-from fusion.strategies import iba_step
+from fusion.solver.normal import Step
+from fusion.solver.strategies import iba_step
 
 
 def dense(lin):
@@ -30,7 +30,7 @@ def flat(step):
 @pytest.fixture(scope="module")
 def system(small_window):
     problem = small_window.problem
-    lin = problem.model.linearize(problem.state)
+    lin = problem.model.linearize(problem.x_star)
     return problem, lin, dense(lin)
 
 
@@ -69,7 +69,7 @@ def test_iba_sherman_morrison_step_equals_dense_solve(system):
     """Eq. 15-17 with one factorisation and two right-hand sides = a dense solve of
     (H_I + lambda diag(H_I)) Delta = -g_I with H_I of Eq. 6 (rank-one term included)."""
     problem, lin, H = system
-    e = problem.e_start
+    e = problem.e_star
     c = problem.c()
     e_t = IBA().e_t_ratio * e
     barrier = Barrier(gamma=(e_t - e) * float(c @ c) / 10.0, e_t=e_t)

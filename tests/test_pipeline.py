@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.runner import METHODS, RunSpec, run
 from benchmarks.simulate import SimulationConfig, simulate
-from fusion.registration import RegistrationError, Similarity, heading_scale_refinement, register, similarity_from_points
+from fusion.sequence.registration import (RegistrationError, Similarity, fit_heading_scale, register,
+                                          similarity_from_points)
 
 DRIVE = {"route": [["straight", 120], ["turn", 90, 10], ["straight", 100]], "scene": {"vehicles": 4}}
 
@@ -22,7 +23,7 @@ def drive():
 @pytest.fixture(scope="module")
 def runs(drive, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
-    return {m: (run(RunSpec(m, k=30), drive, out / m), out / m) for m in METHODS}
+    return {m: (run(RunSpec(m, k=30), drive, out / m)[0], out / m) for m in METHODS}
 
 
 def test_registration_recovers_a_known_similarity():
@@ -32,7 +33,7 @@ def test_registration_recovers_a_known_similarity():
     truth = np.column_stack([1.2 * t, 0.4 * t + 0.05 * t**2, np.zeros_like(t)])
     heading = np.arctan2(np.gradient(truth[:, 1]), np.gradient(truth[:, 0]))
     body = Rotation.from_euler("z", heading[:, None])
-    from benchmarks.trajectory import R_BODY_CAMERA
+    from fusion.sequence.trajectory import R_BODY_CAMERA
 
     R_true = body.as_matrix() @ R_BODY_CAMERA
     secret = Similarity(0.137, Rotation.from_rotvec(rng.standard_normal(3)).as_matrix(), rng.standard_normal(3) * 5)
@@ -54,45 +55,45 @@ def test_similarity_from_points_exact():
     np.testing.assert_allclose(T.R, S.R, atol=1e-12)
 
 
-def test_heading_scale_refinement_recovers_a_yaw_similarity_on_a_straight_road():
-    """The refinement's similarity turns about the vertical only and is exact on noise-free data,
+def test_fit_heading_scale_recovers_a_yaw_similarity_on_a_straight_road():
+    """The refit's similarity turns about the vertical only and is exact on noise-free data,
     also on a collinear (straight) path, where a 3D fit would leave the roll free."""
     rng = np.random.default_rng(5)
     truth = Similarity(1.31, Rotation.from_euler("z", 0.2).as_matrix(), np.array([4.0, -2.0, 0.5]))
     straight = np.column_stack([np.linspace(0, 60, 25), np.zeros(25), np.zeros(25)])
     curved = rng.standard_normal((25, 3)) * [20, 20, 0]
     for sfm in (straight, curved):
-        found = heading_scale_refinement(sfm, truth.apply(sfm))
+        found = fit_heading_scale(sfm, truth.apply(sfm))
         np.testing.assert_allclose(found.apply(sfm), truth.apply(sfm), atol=1e-9)
         assert found.scale == pytest.approx(1.31, rel=1e-12)
         np.testing.assert_allclose(found.R, truth.R, atol=1e-12)
     with pytest.raises(RegistrationError, match="no horizontal motion"):
-        heading_scale_refinement(np.zeros((5, 3)), np.ones((5, 3)))
+        fit_heading_scale(np.zeros((5, 3)), np.ones((5, 3)))
 
 
-def test_registration_is_refined_once_the_gps_has_moved_far_enough(drive, tmp_path):
-    """The heading / scale refinement happens once, at the first keyframe whose GPS is more than
-    ``refinement_distance`` from t0, and summary.json records it; with 0 it never happens."""
-    from benchmarks.runner import gps_at_keyframes
+def test_registration_is_refit_once_the_gps_has_moved_far_enough(drive, tmp_path):
+    """The heading / scale refit happens once, at the first keyframe whose GPS is more than
+    ``refit_distance`` from t0, and summary.json records it; with 0 it never happens."""
+    from fusion.sequence.run import gps_at_keyframes
 
-    gps, _ = gps_at_keyframes(drive)
+    gps = gps_at_keyframes(drive).xyz
     travelled = np.linalg.norm(gps[:, :2] - gps[0, :2], axis=1)
-    summary = run(RunSpec("sfm", k=30), drive, tmp_path / "refined")
-    registered, refined = summary["registrations"]
-    assert registered["event"] == "registered" and refined["event"] == "refined"
+    summary, _ = run(RunSpec("sfm", k=30), drive, tmp_path / "refit")
+    registered, refit = summary["registrations"]
+    assert registered["event"] == "registered" and refit["event"] == "refit"
     assert registered["keyframe"] == int(np.flatnonzero(travelled > 10.0)[0])
-    assert refined["keyframe"] == int(np.flatnonzero(travelled > 50.0)[0])
-    assert refined["gps_positions"] == refined["keyframe"] + 1 - registered["t0"]
-    assert abs(refined["scale"] - 1.0) < 0.5 and abs(refined["heading_deg"]) < 30.0
-    never = run(RunSpec("sfm", k=30, refinement_distance=0.0), drive, tmp_path / "never")
+    assert refit["keyframe"] == int(np.flatnonzero(travelled > 50.0)[0])
+    assert refit["gps_positions"] == refit["keyframe"] + 1 - registered["t0"]
+    assert abs(refit["scale"] - 1.0) < 0.5 and abs(refit["heading_deg"]) < 30.0
+    never, _ = run(RunSpec("sfm", k=30, refit_distance=0.0), drive, tmp_path / "never")
     assert never["run"] == "sfm_k30_rf0"
     assert [r["event"] for r in never["registrations"]] == ["registered"]
-    saved = json.loads((tmp_path / "refined" / "summary.json").read_text())
+    saved = json.loads((tmp_path / "refit" / "summary.json").read_text())
     assert saved["registrations"] == summary["registrations"]
 
 
 def test_a_run_that_never_registers_says_so(drive, tmp_path, caplog):
-    summary = run(RunSpec("eba", k=30, registration_distance=5000.0), drive, tmp_path / "never")
+    summary, _ = run(RunSpec("eba", k=30, registration_distance=5000.0), drive, tmp_path / "never")
     assert summary["registrations"] == [] and "fused" not in summary["statuses"]
     assert any("never registered" in r.getMessage() for r in caplog.records if r.levelname == "WARNING")
 
@@ -105,12 +106,12 @@ def test_similarity_composition():
 
 
 def test_local_ba_never_increases_e(drive):
-    from fusion.sfm import IncrementalSfM
-    from fusion.strategies import levenberg_marquardt
+    from fusion.sequence.sfm import IncrementalSfM
+    from fusion.solver.lm import levenberg_marquardt
 
     m = drive.measurements
     bounds = np.searchsorted(m.obs_keyframe, np.arange(m.n_keyframes + 1))
-    sfm = IncrementalSfM(drive.camera.calibration)
+    sfm = IncrementalSfM(drive.calibration)
     for j in range(30):
         sfm.add_keyframe(m.keyframe_time[j], m.obs_track[bounds[j]:bounds[j + 1]], m.obs_uv[bounds[j]:bounds[j + 1]])
     window = sfm.window(np.arange(20, 30), np.arange(10, 30))
@@ -163,13 +164,13 @@ def test_eba_statuses_and_alpha(runs):
 def test_registration_waits_for_the_chosen_gps_distance(drive, runs, tmp_path):
     """t1 of the registration (Sec. 5.1) is the first keyframe whose GPS is farther than
     ``registration_distance`` from the first one; fusion starts there."""
-    far = run(RunSpec("eba", k=30, registration_distance=40.0), drive, tmp_path / "far")
+    far, _ = run(RunSpec("eba", k=30, registration_distance=40.0), drive, tmp_path / "far")
     assert far["run"] == "eba_k30_r40"
-    from benchmarks.runner import gps_at_keyframes
+    from fusion.sequence.run import gps_at_keyframes
 
-    gps, _ = gps_at_keyframes(drive)
+    gps = gps_at_keyframes(drive).xyz
     for summary_dir, distance in ((runs["eba"][1], 10.0), (tmp_path / "far", 40.0)):
         rows = pd.read_csv(summary_dir / "keyframes.csv")
-        first_fused = int(np.flatnonzero(rows["status"].str.startswith("fused"))[0])
+        first_fused = int(np.flatnonzero(rows["status"] == "fused")[0])
         travelled = np.linalg.norm(gps[:first_fused + 1, :2] - gps[0, :2], axis=1)
         assert travelled.max() > distance and travelled[:first_fused - 1].max() <= distance + 15.0

@@ -8,8 +8,8 @@ import pytest
 
 from benchmarks.cli import main
 from benchmarks.reproduce import ReproduceConfig, check, plan, reproduce
-from benchmarks.scenario import write_scenario
 from benchmarks.simulate import SimulationConfig, simulate
+from fusion.sequence.scenario import write_scenario
 
 TINY = {"route": [["straight", 110], ["turn", 90, 10], ["straight", 70]], "scene": {"vehicles": 2}}
 CONFIG = ReproduceConfig(methods=("sfm", "gps", "uba", "iba", "eba", "ekf"), k=(20, 15), sweep=(0.5,))
@@ -36,6 +36,7 @@ def test_plan_covers_tables_1_to_4():
     assert {f"{m}_k40_w{w:g}" for m in ("uba", "iba") for w in (0.1, 0.5, 2, 10)} <= names
 
 
+@pytest.mark.slow
 def test_tables_have_the_papers_rows_and_columns(result):
     out, written = result
     for name in ("table1", "table2", "table3", "table4", "runs", "report"):
@@ -56,8 +57,12 @@ def test_tables_have_the_papers_rows_and_columns(result):
     assert {"gtsam_version", "config_hash", "time_per_keyframe_median_s"} <= set(runs.columns)
 
 
-def test_resumes_only_missing_runs(result, tiny):
-    out, _ = result
+@pytest.mark.slow
+def test_resumes_only_missing_runs(result, tiny, tmp_path):
+    import shutil
+
+    out = tmp_path / "copy"  # the shared result stays as it was for the other tests
+    shutil.copytree(result[0], out)
     victim = out / "runs" / "eba_k20"
     summary = victim / "summary.json"
     kept = (out / "runs" / "uba_k20" / "summary.json").stat().st_mtime_ns
@@ -72,6 +77,7 @@ def test_resumes_only_missing_runs(result, tiny):
     assert not list(out.rglob("*.tmp*"))
 
 
+@pytest.mark.slow
 def test_check_against_itself_and_a_perturbed_reference(result, tmp_path, capsys):
     out, _ = result
     assert main(["check", str(out / "runs.csv"), str(out / "runs.csv")]) == 0
@@ -92,6 +98,7 @@ def test_check_bad_file(tmp_path, capsys):
     assert "runs.csv" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_dask_local_cluster(tiny, tmp_path):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from benchmarks.cli import main
-from benchmarks.scenario import read_scenario, write_scenario
 from benchmarks.simulate import SimulationConfig, simulate
 from benchmarks.summary import gps_errors
-from fusion.geodesy import LocalFrame
+from fusion.sequence.geodesy import LocalFrame
+from fusion.sequence.scenario import read_scenario, write_scenario
 
 SHORT = {"route": [["straight", 90], ["turn", 90, 9], ["straight", 50]], "scene": {"vehicles": 4}}
 
@@ -44,7 +44,8 @@ def test_read_back_gives_identical_arrays(short):
     assert np.array_equal(back.truth.track_point, scenario.truth.track_point, equal_nan=True)
     np.testing.assert_allclose(back.gps_lat, scenario.gps_lat, atol=1e-10)
     np.testing.assert_allclose(back.groundtruth.positions, scenario.groundtruth.positions, atol=1e-6)
-    assert back.camera == scenario.camera and back.origin == scenario.origin
+    assert back.calibration == scenario.calibration and back.image_size == scenario.image_size
+    assert back.origin == scenario.origin
 
 
 def test_tracks_are_split_and_keyframes_increase(short):
@@ -62,7 +63,7 @@ def test_noise_free_measurements_reproject_exactly():
     config = SimulationConfig.from_dict({**SHORT, "noise": {"pixel_sigma": 0.0, "outlier_fraction": 0.0},
                                          "scene": {"vehicles": 0}})
     scenario = simulate(config)
-    m, truth, cam = scenario.measurements, scenario.truth, scenario.camera
+    m, truth, cam = scenario.measurements, scenario.truth, scenario.calibration
     poses = scenario.keyframe_groundtruth()
     R = poses.camera_rotations[m.obs_keyframe]
     q = np.einsum("mji,mj->mi", R, truth.track_point[m.obs_track] - poses.positions[m.obs_keyframe])
@@ -70,6 +71,7 @@ def test_noise_free_measurements_reproject_exactly():
     assert np.abs(uv - m.obs_uv).max() < 1e-9
 
 
+@pytest.mark.slow
 def test_default_scenario_gps_statistics():
     """The GPS model's defaults on the default 'paper' scenario: mean 4.3 +- 0.5, std 2.3 +- 0.5,
     max 10-14 m (the paper's receiver: 4.28, 2.34, 12.2)."""
@@ -101,11 +103,11 @@ def test_latlon_round_trip_within_a_millimetre():
 
 
 def test_kitti_ground_truth_loaders():
-    from benchmarks.datasets import SHARED_DATA
-    from benchmarks.trajectory import read_kitti_poses
+    from benchmarks.datasets import data_root
+    from fusion.sequence.trajectory import read_kitti_poses
 
     for name, length in (("00.txt", 3724), ("07.txt", 695)):
-        trajectory = read_kitti_poses(SHARED_DATA / "kitti" / name)
+        trajectory = read_kitti_poses(data_root() / "kitti" / name)
         assert abs(trajectory.length() - length) < 10
         assert np.ptp(trajectory.positions[:, 2]) < 0.03 * np.ptp(trajectory.positions[:, :2], axis=0).max()
 
@@ -134,10 +136,10 @@ def test_comma2k19_phone_gps_error():
 
 
 def test_simulate_along_a_tum_trajectory(tmp_path):
-    from benchmarks.trajectory import read_kitti_poses, write_tum
-    from benchmarks.datasets import SHARED_DATA
+    from benchmarks.datasets import data_root
+    from fusion.sequence.trajectory import read_kitti_poses, write_tum
 
-    kitti = read_kitti_poses(SHARED_DATA / "kitti" / "07.txt")
+    kitti = read_kitti_poses(data_root() / "kitti" / "07.txt")
     short = kitti.at(kitti.t[kitti.t <= 15.0])
     write_tum(tmp_path / "drive.tum", short)
     assert main(["simulate", "--trajectory", str(tmp_path / "drive.tum"), "--out", str(tmp_path / "s")]) == 0

@@ -8,7 +8,7 @@ import pytest
 
 from factors import gps_factor
 from fusion import EBA, IBA, UBA, FusionProblem, refine
-from fusion.strategies import STRATEGIES
+from fusion.solver.strategies import STRATEGIES
 
 ALL = [UBA(), IBA(), EBA()]
 
@@ -18,23 +18,23 @@ def test_e_t_equal_to_e_star_returns_x_star(window, strategy):
     """Sec. 5.1: with e_t = e(x*) the fusion result equals the SfM result (GPS ignored)."""
     result = dataclasses.replace(strategy, e_t_ratio=1.0).refine(window.problem)
     assert not result.accepted
-    assert result.state is window.problem.state
-    assert result.e_final == window.problem.e_start
+    assert result.x is window.problem.x_star
+    assert result.e_final == window.problem.e_star
 
 
 @pytest.mark.parametrize("strategy", ALL, ids=lambda s: s.name)
 def test_fusion_moves_towards_gps_within_e_t(window, strategy):
     result = strategy.refine(window.problem)
     assert result.accepted
-    assert result.e_final < result.e_t == pytest.approx(1.05**2 * window.problem.e_start)
-    assert result.gps_distance_final < 0.9 * result.gps_distance_start
+    assert result.e_final < result.e_t == pytest.approx(1.05**2 * window.problem.e_star)
+    assert result.gps_distance_final < 0.9 * result.gps_distance_star
     assert result.iterations <= strategy.max_iterations
     assert window.problem.e(result.values) == pytest.approx(result.e_final, rel=1e-9)
 
 
 def test_iba_keeps_e_below_e_t_at_every_accepted_step(window):
     result = IBA(max_iterations=12).refine(window.problem)
-    assert result.gps_distance_final < 0.5 * result.gps_distance_start
+    assert result.gps_distance_final < 0.5 * result.gps_distance_star
     accepted = [r for r in result.trace if r.accepted]
     assert accepted
     assert all(r.e < result.e_t for r in result.trace)
@@ -57,13 +57,12 @@ def test_eba_alpha_and_constraint(gps_offset):
     assert all(r.c_alpha_norm <= 1e-9 for r in e_iterations)
     assert all(r.e < result.e_t for r in result.trace)
     assert result.alpha == alphas[-1]
-    np.testing.assert_allclose(problem.c_of(result.state), result.alpha * problem.c(), atol=1e-9)
+    np.testing.assert_allclose(problem.c_of(result.x), result.alpha * problem.c(), atol=1e-9)
 
 
 def with_gps_offset(problem, offset):
-    m = problem.model
     gps = {k: v + offset for k, v in problem.gps.items()}
-    return FusionProblem.from_factors(m.factors, m.camera_keys, problem.state, m.point_keys, gps, problem.fixed)
+    return FusionProblem.from_model(problem.model, problem.x_star, gps)
 
 
 def test_uba_output_discarded_above_e_t(window):
@@ -71,7 +70,7 @@ def test_uba_output_discarded_above_e_t(window):
     problem = with_gps_offset(window.problem, np.array([40.0, 0.0, 0.0]))
     result = UBA(beta_scale=10.0, max_iterations=10).refine(problem)
     assert not result.accepted
-    assert result.state is problem.state
+    assert result.x is problem.x_star
     assert "e_t" in result.reason
     assert any(r.accepted for r in result.trace)  # UBA did move; its output was discarded
 
@@ -83,31 +82,29 @@ def test_uba_converges_to_gtsam_levenberg_marquardt(small_window):
     result = UBA(max_iterations=60, min_decrease=0.0).refine(problem)
     (key, xyz), = problem.gps.items()
     graph = problem.graph.clone()
-    graph.add(gps_factor(key, xyz, result.weight))
+    graph.add(gps_factor(key, xyz, result.beta))
     for k in problem.fixed:
-        graph.add(gtsam.NonlinearEqualityPose3(k, problem.values.atPose3(k)))
+        graph.add(gtsam.NonlinearEqualityPose3(k, problem.x_star_values.atPose3(k)))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(200)
     params.setRelativeErrorTol(1e-15)
     params.setAbsoluteErrorTol(1e-15)
-    expected = gtsam.LevenbergMarquardtOptimizer(graph, problem.values, params).optimize()
+    expected = gtsam.LevenbergMarquardtOptimizer(graph, problem.x_star_values, params).optimize()
     ours = result.values
     for k in small_window.camera_keys:
         np.testing.assert_allclose(ours.atPose3(int(k)).translation(), expected.atPose3(int(k)).translation(),
                                    atol=1e-6)
-    e_u_ours = result.e_final + result.weight * result.gps_distance_final**2
+    e_u_ours = result.e_final + result.beta * result.gps_distance_final**2
     assert e_u_ours == pytest.approx(2.0 * graph.error(expected), rel=1e-9)
 
 
 def test_generic_gtsam_path_equals_fast_path(small_window):
     """The same problem through GTSAM's own linearisation (generic path) gives the same result."""
     fast = small_window.problem
-    generic = FusionProblem(fast.graph, fast.values, fast.gps, fast.fixed)
-    assert type(generic.model).__name__ == "ProjectionModel"  # the graph is recognised...
-    from fusion.models import GraphModel
-
-    generic.model = GraphModel(fast.graph, fast.values, fast.fixed)  # ...so force the generic path
-    generic.state = fast.values
+    assert type(FusionProblem(fast.graph, fast.x_star_values, fast.gps, fast.fixed).model).__name__ == \
+        "ProjectionModel"  # the graph is recognised...
+    generic = FusionProblem(fast.graph, fast.x_star_values, fast.gps, fast.fixed, fast_path=False)  # ...or not
+    assert type(generic.model).__name__ == "GraphModel"
     for name in STRATEGIES:
         a, b = refine(fast, name), refine(generic, name)
         assert a.accepted == b.accepted and a.iterations == b.iterations
@@ -121,14 +118,14 @@ def test_user_graph_with_other_factor_types(small_window):
     base = small_window.problem
     graph = base.graph.clone()
     first, second = (int(k) for k in small_window.camera_keys[-2:])
-    rel = base.values.atPose3(first).between(base.values.atPose3(second))
+    rel = base.x_star_values.atPose3(first).between(base.x_star_values.atPose3(second))
     graph.add(gtsam.BetweenFactorPose3(first, second, rel, gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
-    problem = FusionProblem(graph, base.values, base.gps, base.fixed)
+    problem = FusionProblem(graph, base.x_star_values, base.gps, base.fixed)
     assert type(problem.model).__name__ == "GraphModel"
     for name in STRATEGIES:
         result = refine(problem, name)
         assert result.accepted and result.e_final < result.e_t
-        assert result.gps_distance_final < result.gps_distance_start
+        assert result.gps_distance_final < result.gps_distance_star
 
 
 def test_several_gps_keys():
@@ -139,7 +136,7 @@ def test_several_gps_keys():
     for name in STRATEGIES:
         result = refine(problem, name)
         assert result.accepted and result.e_final < result.e_t
-        assert result.gps_distance_final < 0.5 * result.gps_distance_start
+        assert result.gps_distance_final < 0.5 * result.gps_distance_star
 
 
 def test_eq21_predicts_the_increase_of_e(window):
@@ -148,8 +145,8 @@ def test_eq21_predicts_the_increase_of_e(window):
     problem = window.problem
     delta1 = 0.05 * np.array([1.0, -0.5, 0.2])  # 5 cm
     predicted = problem.predicted_increase(delta1)
-    moved = problem.model.retract(problem.state, problem.minimising_step(delta1))
-    increase = problem.model.error(moved) - problem.e_start
+    moved = problem.model.retract(problem.x_star, problem.minimising_step(delta1))
+    increase = problem.model.error(moved) - problem.e_star
     assert predicted > 0
     assert increase == pytest.approx(predicted, rel=0.05)
 
@@ -159,3 +156,13 @@ def test_refine_by_name_passes_parameters(window):
     assert result.strategy == "eba" and result.iterations <= 2
     with pytest.raises(ValueError, match="unknown strategy"):
         refine(window.problem, "sqp")
+
+
+def test_make_strategy_scales_the_weight_of_eq22():
+    from fusion import make_strategy
+
+    assert make_strategy("uba", 2.0) == UBA(beta_scale=2.0)
+    assert make_strategy("iba", 0.5) == IBA(gamma_scale=0.5)
+    assert make_strategy("eba") == EBA()
+    with pytest.raises(ValueError, match="no weight"):
+        make_strategy("eba", 2.0)

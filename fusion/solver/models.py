@@ -5,10 +5,11 @@ Two implementations of one small interface, chosen by ``FusionProblem``:
 - ``GraphModel``: any ``gtsam.NonlinearFactorGraph``; linearised by GTSAM (``linearize`` +
   ``sparseJacobian_``). The generic path: a GTSAM user's own factor types work.
 - ``ProjectionModel``: the project's reprojection factors as arrays (``factors.ProjectionFactors``),
-  residuals and Jacobians vectorised in numpy; about 10x faster, equal to GTSAM's to 1e-9 (tested).
+  residuals, Jacobians and normal equations in one compiled pass (numba); about 10x faster, equal to
+  GTSAM's to 1e-9 (tested).
 
 Both use the same chart for poses, world-frame translation: ``(R, t) + (w, u) = (R Exp(w), t + u)``,
-so x1 (camera positions) is exactly linear in the unknowns (paper Eq. 8 with C1 = I, design.md Sec. 4).
+so x1 (camera positions) is exactly linear in the unknowns (paper Eq. 8 with C1 = I, docs/conventions.md).
 Fixed keys are not unknowns: they keep their values and have no columns.
 Reduced unknowns (poses and any non-point variable) come first, in sorted key order, 6 per pose
 (rotation, then translation); eliminated 3D points follow.
@@ -17,7 +18,7 @@ Reduced unknowns (poses and any non-point variable) come first, in sorted key or
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol, Union
 
 import gtsam
 import numpy as np
@@ -26,20 +27,21 @@ from scipy.spatial.transform import Rotation
 
 from factors.projection import ProjectionFactors
 
-from .errors import InvalidProblemError
+from ..errors import InvalidProblemError
 from .normal import NormalEquations, Step
 
 
 class ResidualModel(Protocol):
     """What the fusion algorithms need of e(x) = ||E(x)||^2."""
 
+    fixed: frozenset[int]  # keys held constant (not unknowns)
     position_index: dict[int, np.ndarray]  # free pose key -> its 3 translation unknowns (reduced)
 
-    def error(self, state: Any) -> float: ...
-    def linearize(self, state: Any) -> NormalEquations: ...
-    def retract(self, state: Any, step: Step) -> Any: ...
-    def position(self, state: Any, key: int) -> np.ndarray: ...
-    def to_values(self, state: Any) -> gtsam.Values: ...
+    def error(self, state: "State") -> float: ...
+    def linearize(self, state: "State") -> NormalEquations: ...
+    def retract(self, state: "State", step: Step) -> "State": ...
+    def position(self, state: "State", key: int) -> np.ndarray: ...
+    def to_values(self, state: "State") -> gtsam.Values: ...
 
 
 def _lookup(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
@@ -61,6 +63,9 @@ class ProjectionState:
     points: np.ndarray  # (np, 3)
 
 
+State = Union[ProjectionState, gtsam.Values]  # x as a residual model represents it
+
+
 class ProjectionModel:
     """e(x) of a ``ProjectionFactors`` batch over cameras ``camera_keys`` and points ``point_keys``."""
 
@@ -72,6 +77,7 @@ class ProjectionModel:
         fixed: frozenset[int] = frozenset(),
     ) -> None:
         self.factors = factors
+        self.fixed = frozenset(int(k) for k in fixed)
         self.camera_keys = np.asarray(camera_keys, np.uint64)
         self.point_keys = np.asarray(point_keys, np.uint64)
         self.obs_camera = _lookup(self.camera_keys, factors.pose_keys)
@@ -159,6 +165,7 @@ class GraphModel:
 
     def __init__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, fixed: frozenset[int]):
         self.graph = graph
+        self.fixed = frozenset(int(k) for k in fixed)
         keys = sorted(int(k) for k in graph.keyVector())
         missing = [k for k in keys if not values.exists(k)]
         if missing:

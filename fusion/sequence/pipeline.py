@@ -1,7 +1,7 @@
 """The sequence level: every method is an ``Estimator`` fed one keyframe at a time.
 
 ``FusionPipeline`` is the paper's Sec. 5.1: the incremental SfM with local BA (steps 1-4), its
-registration in the GPS frame (refined once the GPS has moved 50 m: ``_refine_registration``), then
+registration in the GPS frame (refit once the GPS has moved 50 m: ``_refit_registration``), then
 step 5 for every new keyframe: x* from one iteration of the LBA over the k most recent keyframes,
 and the chosen fusion BA (UBA / IBA / EBA) through the public ``FusionProblem`` API with x1 = the
 newest keyframe's position and its GPS interpolated at the keyframe time. With ``strategy=None`` it
@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Protocol
 
 import numpy as np
@@ -21,13 +22,35 @@ from gtsam.symbol_shorthand import X
 
 from factors.projection import Calibration
 
-from .errors import FusionError
-from .problem import FusionProblem
-from .registration import RegistrationError, Similarity, heading_scale_refinement, register
+from ..errors import FusionError
+from ..solver.lm import bundle_adjust
+from ..solver.problem import FusionProblem
+from ..solver.strategies import Strategy
+from .registration import RegistrationError, Similarity, fit_heading_scale, register
 from .sfm import IncrementalSfM, SfMConfig, SfMFailure
-from .strategies import Strategy, bundle_adjust
 
 log = logging.getLogger(__name__)
+
+
+class KeyframeStatus(str, Enum):
+    """What happened to a keyframe (the ``status`` column of keyframes.csv)."""
+
+    INIT = "init"  # buffered while the SfM initialises by two-view geometry
+    SFM = "sfm"  # posed by the SfM, nothing fused (SfM alone, or not yet registered in the GPS frame)
+    REGISTERED = "registered"  # the map was registered in the GPS frame at this keyframe (Sec. 5.1)
+    FUSED = "fused"  # a fusion BA moved the keyframe towards its GPS, with e < e_t
+    REJECTED = "rejected"  # the fusion BA's output was discarded (UBA: e >= e_t): x* kept
+    NO_GPS = "no-gps"  # no GPS fix near the keyframe (a dropout): plain local BA
+    GPS_OUTLIER = "gps-outlier"  # the GPS gate refused the fix (a multipath jump): not fused
+    FUSION_FAILED = "fusion-failed"  # the fusion problem was degenerate: x* kept
+    FAILED = "failed"  # the SfM could not pose the keyframe: it keeps its predecessor's pose
+    MAP_RESET = "map-reset"  # GPS and fused SfM disagreed for too long: the map is rebuilt
+    RECOVERED = "recovered"  # (iSAM2) an update failed and the smoother was rebuilt without some points
+    GPS = "gps"  # (GPS alone) a fix at this keyframe
+    GPS_GAP = "gps-gap"  # (GPS alone) inside a dropout: interpolated across it
+
+    def __str__(self) -> str:
+        return self.value
 
 
 @dataclass(frozen=True)
@@ -47,14 +70,15 @@ class KeyframeReport:
 
     index: int
     time: float
-    status: str  # init | sfm | registered | fused | rejected | no-gps | gps-outlier | failed | ...
+    status: KeyframeStatus
+    pose_predicted: bool = False  # P3P failed: the constant-velocity pose, refined by the local BA
     rms: float = float("nan")  # RMS reprojection error (px) of the fusion window at this keyframe
     alpha: float = float("nan")  # EBA's alpha
     accepted: bool = False
     iterations: int = 0
     gps_distance: float = float("nan")  # ||c(x*)||: SfM prediction to GPS before fusion (m)
     seconds: float = 0.0
-    stages: dict = field(default_factory=dict)  # seconds per stage
+    stages: dict[str, float] = field(default_factory=dict)  # seconds per stage
 
 
 class Estimator(Protocol):
@@ -74,7 +98,7 @@ class Estimator(Protocol):
 
     @property
     def registrations(self) -> list[dict]:
-        """The registrations in the GPS frame so far, and their refinements (for summary.json)."""
+        """The registrations in the GPS frame so far, and their refits (for summary.json)."""
         ...
 
 
@@ -82,7 +106,7 @@ class Estimator(Protocol):
 class PipelineConfig:
     k: int = 40  # keyframes of the fusion window (Sec. 5.1)
     registration_distance: float = 10.0  # m of GPS motion between t0 and t1 (Sec. 5.1)
-    refinement_distance: float = 50.0  # m of GPS motion from t0: heading and scale re-fitted (0: never)
+    refit_distance: float = 50.0  # m of GPS motion from t0: heading and scale re-fitted (0: never)
     gps_gate: float = 15.0  # m: GPS moving against the SfM motion by more than this is an outlier
     gate_interval: float = 1.0  # s: the gate looks back this far (one fix period of a 1 Hz GPS)
     gate_max_age: float = 10.0  # s: after a longer gap in the fused GPS, the returning GPS is believed
@@ -112,7 +136,7 @@ class GPSGate:
         self._rejected = 0
 
     @classmethod
-    def from_config(cls, config: "PipelineConfig") -> "GPSGate":
+    def from_config(cls, config: PipelineConfig) -> "GPSGate":
         return cls(config.gps_gate, config.gate_interval, config.gate_max_age, config.gate_patience)
 
     def innovation(self, t: float, offset: np.ndarray) -> float | None:
@@ -134,7 +158,7 @@ class GPSGate:
         self._history.append((t, np.asarray(offset, float), np.asarray(pull, float)))
 
     def reset(self) -> None:
-        """Forget the history (a new frame: registration, refinement, re-initialised map)."""
+        """Forget the history (a new frame: registration, refit, re-initialised map)."""
         self._history, self._rejected = [], 0
 
 
@@ -151,7 +175,7 @@ class FusionPipeline:
         self.registration: Similarity | None = None
         self.gate = GPSGate.from_config(config)
         self._segment = (0, 0)  # first keyframe and first point of the map being registered
-        self._t0: int | None = None  # t0 of the registration, until it is refined
+        self._t0: int | None = None  # t0 of the registration, until it is refit
         self._gated: set[int] = set()  # keyframes whose GPS the gate refused
         self._diverged_since: float | None = None
         self._registrations: list[dict] = []
@@ -174,33 +198,31 @@ class FusionPipeline:
         j = keyframe.index
         if j != self.sfm.n_keyframes:
             raise FusionError(f"keyframe {j} added out of order (expected {self.sfm.n_keyframes})")
-        report = KeyframeReport(j, keyframe.time, "sfm")
+        report = KeyframeReport(j, keyframe.time, KeyframeStatus.SFM)
         try:
             posed = self.sfm.add_keyframe(keyframe.time, keyframe.tracks, keyframe.uv)
-            if self.sfm.predicted_run:
-                report.status = "pose-predicted"
+            report.pose_predicted = self.sfm.predicted_run > 0
         except SfMFailure as exc:
             log.warning("%s", exc)
-            self._hold_pose(j)
-            report.status = "failed"
+            self.sfm.hold_pose(j)
+            report.status = KeyframeStatus.FAILED
             posed = []
             if self.sfm.initialised:
                 self._restart(j)
-        if not self.sfm.initialised and report.status != "failed":
-            report.status = "init"
-            self._hold_pose(j)
+        if not self.sfm.initialised and report.status != KeyframeStatus.FAILED:
+            report.status = KeyframeStatus.INIT
+            self.sfm.hold_pose(j)
         elif self.registration is None:
             self._try_register()
             if self.registration is not None:
-                report.status = "registered"
+                report.status = KeyframeStatus.REGISTERED
         t_fusion = time.perf_counter()
-        if self.registration is not None and posed and report.status != "failed":
-            predicted = report.status == "pose-predicted"
+        if self.registration is not None and posed and report.status != KeyframeStatus.FAILED:
             self._fusion_step(j, report)
-            if predicted and report.status in ("sfm", "fused"):
-                report.status += "+pose-predicted"
-        if self._t0 is not None and report.status in ("sfm", "fused", "rejected"):
-            self._refine_registration(j)
+        # the refit waits for a keyframe that the SfM posed by P3P and the fusion kept or judged
+        if (self._t0 is not None and not report.pose_predicted
+                and report.status in (KeyframeStatus.SFM, KeyframeStatus.FUSED, KeyframeStatus.REJECTED)):
+            self._refit_registration(j)
         stages = {k: v - before[k] for k, v in vars(self.sfm.stage).items()}
         stages["fusion"] = time.perf_counter() - t_fusion
         report.stages = stages
@@ -233,7 +255,7 @@ class FusionPipeline:
 
     # --- registration (Sec. 5.1) ------------------------------------------------------------------
     def _try_register(self) -> None:
-        first, first_point = self._segment
+        first, _ = self._segment
         have = [i for i, g in enumerate(self.gps) if g is not None and self.sfm.posed[i] and i >= first]
         if not have:
             return
@@ -249,18 +271,17 @@ class FusionPipeline:
         except RegistrationError as exc:
             log.warning("registration postponed: %s", exc)
             return
-        sfm = self.sfm
-        self._apply(similarity)
+        self.sfm.apply_similarity(similarity, *self._segment)
         self.registration = similarity
-        self._t0 = t0 if self.config.refinement_distance > 0 else None
+        self._t0 = t0 if self.config.refit_distance > 0 else None
         self._registrations.append({"event": "registered", "keyframe": len(self.gps) - 1, "t0": t0, "t1": t1,
                                     "scale": similarity.scale})
         log.info("registered at keyframe %d (t0 = %.2f s, t1 = %.2f s): scale %.3f", len(self.gps) - 1,
-                 sfm.times[t0], sfm.times[t1], similarity.scale)
+                 self.sfm.times[t0], self.sfm.times[t1], similarity.scale)
 
-    def _refine_registration(self, j: int) -> None:
-        """Once the GPS is ``refinement_distance`` from t0, heading, scale and position of the map
-        are re-fitted to every GPS position since t0 that the gate accepted (the vertical is kept).
+    def _refit_registration(self, j: int) -> None:
+        """Once the GPS is ``refit_distance`` from t0, heading, scale and position of the map are
+        re-fitted to every GPS position since t0 that the gate accepted (the vertical is kept).
 
         The paper's t1 (GPS "greater than 10 meters" away) gives a registration whose heading and
         scale are off by the GPS error over ~10 m: a low-cost GPS moves 1.3-4.6 m per axis in 2-6 s
@@ -270,31 +291,23 @@ class FusionPipeline:
         as future work ("improvement to initialize the visual reconstruction in the GPS
         coordinate system", Sec. 6)."""
         t0 = self._t0
-        if self.gps[j] is None or np.linalg.norm(self.gps[j][:2] - self.gps[t0][:2]) <= self.config.refinement_distance:
+        if self.gps[j] is None or np.linalg.norm(self.gps[j][:2] - self.gps[t0][:2]) <= self.config.refit_distance:
             return
         span = [i for i in range(t0, j + 1) if self.gps[i] is not None and self.sfm.posed[i] and i not in self._gated]
         try:
-            refinement = heading_scale_refinement(self.sfm.t[span], np.array([self.gps[i] for i in span]))
+            refit = fit_heading_scale(self.sfm.t[span], np.array([self.gps[i] for i in span]))
         except RegistrationError as exc:
-            log.warning("registration not refined: %s", exc)
+            log.warning("registration not refit: %s", exc)
             return
-        self._apply(refinement)
-        self.registration = refinement.after(self.registration)
+        self.sfm.apply_similarity(refit, *self._segment)
+        self.registration = refit.after(self.registration)
         self._t0 = None
         self.gate.reset()  # its offsets were in the old frame
-        heading = float(np.degrees(np.arctan2(refinement.R[1, 0], refinement.R[0, 0])))
-        self._registrations.append({"event": "refined", "keyframe": j, "gps_positions": len(span),
-                                    "heading_deg": heading, "scale": refinement.scale})
-        log.info("keyframe %d: registration refined over %d GPS positions: heading %+.2f deg, scale x %.3f", j,
-                 len(span), heading, refinement.scale)
-
-    def _apply(self, similarity: Similarity) -> None:
-        """Map the current segment (its keyframes and points) by ``similarity``."""
-        first, first_point = self._segment
-        sfm = self.sfm
-        sfm.R[first:] = np.einsum("ij,njk->nik", similarity.R, sfm.R[first:])
-        sfm.t[first:] = similarity.apply(sfm.t[first:])
-        sfm.points[first_point:] = similarity.apply(sfm.points[first_point:])
+        heading = float(np.degrees(np.arctan2(refit.R[1, 0], refit.R[0, 0])))
+        self._registrations.append({"event": "refit", "keyframe": j, "gps_positions": len(span),
+                                    "heading_deg": heading, "scale": refit.scale})
+        log.info("keyframe %d: registration refit over %d GPS positions: heading %+.2f deg, scale x %.3f", j,
+                 len(span), heading, refit.scale)
 
     # --- the fusion step (Sec. 5.1, step 5) --------------------------------------------------------
     def _fusion_step(self, j: int, report: KeyframeReport) -> None:
@@ -306,7 +319,7 @@ class FusionPipeline:
             window = sfm.window(free, observers)
         except SfMFailure as exc:
             log.warning("keyframe %d: fusion skipped: %s", j, exc)
-            report.status = "fusion-failed"
+            report.status = KeyframeStatus.FUSION_FAILED
             return
         n_obs = len(window.factors)
         if self.strategy is None:  # SfM alone: the window's image error, nothing optimised
@@ -317,48 +330,42 @@ class FusionPipeline:
         gps = self.gps[j]
         report.rms = float(np.sqrt(e_star / n_obs))
         if gps is None:
-            report.status = "no-gps"
+            report.status = KeyframeStatus.NO_GPS
             return
-        offset = gps - x_star.t[len(free) - 1]  # c(x*), GPS minus the SfM prediction
+        newest = window.row(j)
+        offset = gps - x_star.t[newest]  # c(x*), GPS minus the SfM prediction
         report.gps_distance = float(np.linalg.norm(offset))
         keyframe_time = sfm.times[j]
         if self._diverged(keyframe_time, report.gps_distance):
             log.warning("keyframe %d: the GPS has been more than %.0f m from the SfM for %.0f s: map rebuilt",
                         j, cfg.divergence_distance, cfg.divergence_time)
-            report.status = "map-reset"
+            report.status = KeyframeStatus.MAP_RESET
             self._restart(j)
             return
         innovation = self.gate.innovation(keyframe_time, offset)
         if innovation is not None:
-            report.status = "gps-outlier"
+            report.status = KeyframeStatus.GPS_OUTLIER
             self._gated.add(j)
             log.info("keyframe %d: GPS moved %.1f m against the SfM motion within %.0f s (gate %.0f m): not fused",
                      j, innovation, cfg.gate_interval, cfg.gps_gate)
             return
         pull = np.zeros(3)
-        fixed = frozenset(int(X(int(k))) for k in window.fixed)
         try:
-            problem = FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, fixed)
+            problem = FusionProblem.from_model(window.model, x_star, {int(X(j)): gps})
             result = self.strategy.refine(problem)
         except FusionError as exc:
             log.warning("keyframe %d: fusion failed: %s", j, exc)
-            report.status = "fusion-failed"
+            report.status = KeyframeStatus.FUSION_FAILED
             return
         report.accepted = result.accepted
         report.iterations = result.iterations
         report.alpha = float("nan") if result.alpha is None else result.alpha
         report.rms = float(np.sqrt(result.e_final / n_obs))
-        report.status = "fused" if result.accepted else "rejected"
+        report.status = KeyframeStatus.FUSED if result.accepted else KeyframeStatus.REJECTED
         if result.accepted:
-            pull = result.state.t[len(free) - 1] - x_star.t[len(free) - 1]
-            sfm.write_back(window, result.state)
+            pull = result.x.t[newest] - x_star.t[newest]
+            sfm.write_back(window, result.x)
         self.gate.record(keyframe_time, offset, pull)
-
-    def _hold_pose(self, j: int) -> None:
-        """A keyframe whose pose failed keeps its predecessor's pose (never NaN); logged by caller."""
-        if j > 0:
-            self.sfm.R[j] = self.sfm.R[j - 1]
-            self.sfm.t[j] = self.sfm.t[j - 1]
 
 
 class GPSOnly:
@@ -374,7 +381,8 @@ class GPSOnly:
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         self._t.append(keyframe.time)
         self._xyz.append(None if keyframe.gps is None else np.asarray(keyframe.gps, float))
-        return KeyframeReport(keyframe.index, keyframe.time, "gps" if keyframe.gps is not None else "gps-gap")
+        status = KeyframeStatus.GPS if keyframe.gps is not None else KeyframeStatus.GPS_GAP
+        return KeyframeReport(keyframe.index, keyframe.time, status)
 
     def positions(self) -> np.ndarray:
         t = np.array(self._t)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from .errors import InputError
+from ..errors import InputError
 
 log = logging.getLogger(__name__)
 

@@ -28,7 +28,9 @@ import cv2
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from .errors import FusionError
+from factors.projection import Calibration
+
+from ..errors import FusionError
 
 log = logging.getLogger(__name__)
 
@@ -77,12 +79,13 @@ class _Image:
 
 
 class FrontEnd:
-    """Feed images in order (``add``), then ``tracks()``. ``K`` is the 3 x 3 intrinsic matrix,
-    ``distortion`` OpenCV's (k1, k2, p1, p2[, k3]); observations are undistorted to the pinhole ``K``."""
+    """Feed images in order (``add``), then ``tracks()``. Observations are undistorted (by the
+    calibration's OpenCV distortion) to its pinhole. Every image must have the first one's size."""
 
-    def __init__(self, K: np.ndarray, distortion=None, config: FrontEndConfig = FrontEndConfig(), seed: int = 0):
-        self.K = np.asarray(K, float)
-        self.distortion = np.zeros(5) if distortion is None else np.asarray(distortion, float)
+    def __init__(self, calibration: Calibration, config: FrontEndConfig = FrontEndConfig(), seed: int = 0):
+        self.calibration = calibration
+        self.K = calibration.matrix()
+        self.distortion = np.asarray(calibration.distortion, float) if calibration.distortion else np.zeros(5)
         self.config = config
         cv2.setRNGSeed(seed)  # OpenCV's RANSAC draws
         self._next_track = 0
@@ -99,8 +102,13 @@ class FrontEnd:
     def add(self, image: np.ndarray) -> None:
         t0 = time.perf_counter()
         gray = _gray(image)
+        size = (int(gray.shape[1]), int(gray.shape[0]))
         if self._image_size is None:
-            self._image_size = (int(gray.shape[1]), int(gray.shape[0]))
+            self._check_principal_point(size)
+            self._image_size = size
+        elif size != self._image_size:
+            raise FrontEndError(f"image {self._frames} is {size[0]}x{size[1]}, the first image "
+                                f"{self._image_size[0]}x{self._image_size[1]}: every frame must have one size")
         current = self._detect(gray)
         index = self._frames
         self._current = current
@@ -153,6 +161,14 @@ class FrontEnd:
                  out.frames, len(out.keyframe_frame), renumbered.max() + 1, len(out.obs_track),
                  out.frames_per_second)
         return out
+
+    def _check_principal_point(self, size: tuple[int, int]) -> None:
+        """A principal point outside the image is a wrong calibration (another camera, or pixels
+        given in other units): every projection would be off."""
+        c = self.calibration
+        if not (0.0 <= c.cx <= size[0] and 0.0 <= c.cy <= size[1]):
+            raise FrontEndError(f"the calibration's principal point ({c.cx:g}, {c.cy:g}) lies outside the "
+                                f"{size[0]}x{size[1]} images: is it this camera's calibration?")
 
     # --- steps -------------------------------------------------------------------------------
     def _detect(self, gray: np.ndarray) -> _Image:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -22,10 +22,22 @@ from gtsam.symbol_shorthand import L, X
 
 from factors.projection import Calibration, ProjectionFactors
 
-from .models import ProjectionModel, ProjectionState
-from .strategies import bundle_adjust
+from ..solver.lm import bundle_adjust
+from ..solver.models import ProjectionModel, ProjectionState
+from .registration import Similarity
 
 log = logging.getLogger(__name__)
+
+# Tracks are split every 5 views (Sec. 4.3: "track whose length is larger than 5 is splitted in
+# several tracks"): the simulator's tracks, the real features' and the SfM's look-back all use this.
+MAX_TRACK_VIEWS = 5
+
+
+def triangulation_angle(points: np.ndarray, centre_a: np.ndarray, centre_b: np.ndarray) -> np.ndarray:
+    """Angle (degrees) at each point between the rays from camera centres a and b (row-wise, broadcast)."""
+    ra, rb = np.asarray(points) - centre_a, np.asarray(points) - centre_b
+    cos = np.einsum("...i,...i->...", ra, rb) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1) + 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 @dataclass(frozen=True)
@@ -41,7 +53,7 @@ class SfMConfig:
     min_angle_deg: float = 1.0  # triangulation angle of a new point
     init_min_parallax: float = 12.0  # px, median displacement between the two initial keyframes
     init_min_matches: int = 60
-    max_track_span: int = 5  # tracks are at most this many keyframes long (Sec. 4.3)
+    max_track_span: int = MAX_TRACK_VIEWS  # tracks are at most this many keyframes long (Sec. 4.3)
     max_predicted: int = 5  # keyframes in a row that may take the constant-velocity pose when P3P fails
 
 
@@ -61,8 +73,9 @@ class StageTimes:
 
 
 @dataclass
-class Window:
-    """A BA problem over some keyframes of the map: free ones and fixed observers."""
+class MapWindow:
+    """A BA problem over some keyframes of the map: free ones and fixed observers. The state's
+    cameras are the free keyframes (ascending), then the fixed ones."""
 
     free: np.ndarray  # keyframe indices
     fixed: np.ndarray
@@ -70,15 +83,13 @@ class Window:
     factors: ProjectionFactors
     model: ProjectionModel
     state: ProjectionState
-    obs_ref: list = field(default_factory=list)  # (keyframe, indices into its observations) per block
 
-    @property
-    def camera_keys(self) -> np.ndarray:
-        return _keys(X, np.r_[self.free, self.fixed])
-
-    @property
-    def point_keys(self) -> np.ndarray:
-        return _keys(L, self.points)
+    def row(self, keyframe: int) -> int:
+        """The row of a free keyframe in the window's state."""
+        row = int(np.searchsorted(self.free, keyframe))
+        if row >= len(self.free) or self.free[row] != keyframe:
+            raise KeyError(f"keyframe {keyframe} is not free in this window")
+        return row
 
 
 class SfMFailure(RuntimeError):
@@ -89,7 +100,7 @@ class IncrementalSfM:
     """The map: keyframe poses, 3D points and observations, grown one keyframe at a time."""
 
     def __init__(self, calibration: Calibration, config: SfMConfig = SfMConfig(), seed: int = 0):
-        self.calibration = calibration
+        self.calibration = calibration.undistorted  # the observations are undistorted pixels
         self.config = config
         self.K = calibration.matrix()
         cv2.setRNGSeed(seed)  # OpenCV's RANSAC draws from its global RNG
@@ -145,7 +156,27 @@ class IncrementalSfM:
     def centres(self) -> np.ndarray:
         return self.t.copy()
 
-    def window(self, free: np.ndarray, observers: np.ndarray | None = None) -> Window:
+    # --- the map's state is changed through these (the pipeline and the baselines use them) --------
+    def set_pose(self, k: int, R: np.ndarray, t: np.ndarray) -> None:
+        """Keyframe k's camera-to-world pose, estimated elsewhere (a fusion, a smoother)."""
+        self.R[k], self.t[k] = R, t
+
+    def hold_pose(self, k: int) -> None:
+        """Keyframe k, whose pose failed, keeps its predecessor's pose (never NaN)."""
+        if k > 0:
+            self.R[k], self.t[k] = self.R[k - 1], self.t[k - 1]
+
+    def set_point(self, p: int, xyz: np.ndarray) -> None:
+        self.points[p] = xyz
+
+    def apply_similarity(self, similarity: Similarity, first_keyframe: int, first_point: int) -> None:
+        """Map keyframes from ``first_keyframe`` and points from ``first_point`` on (one map of the
+        sequence) by ``similarity``: a new world frame, the same reprojection errors."""
+        self.R[first_keyframe:] = np.einsum("ij,njk->nik", similarity.R, self.R[first_keyframe:])
+        self.t[first_keyframe:] = similarity.apply(self.t[first_keyframe:])
+        self.points[first_point:] = similarity.apply(self.points[first_point:])
+
+    def window(self, free: np.ndarray, observers: np.ndarray | None = None) -> MapWindow:
         """The BA over keyframes ``free`` with the points they observe (inliers), these points'
         observations in ``observers`` too (fixed poses) and in every other keyframe of ``free``."""
         free = np.asarray(free)
@@ -153,7 +184,7 @@ class IncrementalSfM:
         pts = np.unique(np.concatenate([self.obs[k].point[(self.obs[k].point >= 0) & self.obs[k].inlier]
                                         for k in free] + [np.zeros(0, int)]))
         pts = pts[self.alive[pts]]
-        cam_idx, pt_idx, uv, refs = [], [], [], []
+        cam_idx, pt_idx, uv = [], [], []
         used_fixed = []
         for k in np.union1d(free, observers):
             o = self.obs[k]
@@ -164,7 +195,6 @@ class IncrementalSfM:
             cam_idx.append(np.full(len(sel), k))
             pt_idx.append(o.point[sel])
             uv.append(o.uv[sel])
-            refs.append((k, sel))
             if k not in free:
                 used_fixed.append(k)
         if not cam_idx:  # e.g. a pose predicted while turning in place, with nothing triangulated
@@ -177,15 +207,15 @@ class IncrementalSfM:
                                     np.full(len(uv), self.config.pixel_sigma), self.calibration)
         model = ProjectionModel(factors, cam_keys, pt_keys, frozenset(int(X(int(k))) for k in fixed))
         state = ProjectionState(self.R[cams].copy(), self.t[cams].copy(), self.points[pts].copy())
-        return Window(free, fixed, pts, factors, model, state, refs)
+        return MapWindow(free, fixed, pts, factors, model, state)
 
-    def write_back(self, window: Window, state: ProjectionState) -> None:
+    def write_back(self, window: MapWindow, state: ProjectionState) -> None:
         nf = len(window.free)
         self.R[window.free] = state.R[:nf]
         self.t[window.free] = state.t[:nf]
         self.points[window.points] = state.points
 
-    def select_inliers(self, window: Window) -> int:
+    def select_inliers(self, window: MapWindow) -> int:
         """Re-classify every observation of the window's points in the window's keyframes (outliers
         of earlier passes included): inlier iff its reprojection error is below the threshold.
         Points left with fewer than two inlier views die. Returns the outlier count."""
@@ -332,10 +362,7 @@ class IncrementalSfM:
         # checks: positive depth and reprojection in every view so far, and the triangulation angle:
         # cfg.min_angle_deg from two views, 40 % of it once three or more views agree (a point near
         # the focus of expansion, badly placed by two views, is caught by the third)
-        ca, cb = self.t[first_kf], self.t[j]
-        ra, rb = X_ - ca, X_ - cb
-        cos = np.einsum("ij,ij->i", ra, rb) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1) + 1e-12)
-        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        angle = triangulation_angle(X_, self.t[first_kf], self.t[j])
         good = (angle >= np.where(n_views >= 3, 0.4, 1.0) * cfg.min_angle_deg) & np.all(np.isfinite(X_), axis=1)
         err, z = self._reprojection(np.full(len(X_), j), X_, uv_b)
         good &= (z > 0) & (err < cfg.inlier_threshold)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .errors import FusionError
+from ..errors import FusionError
 
 
 class RegistrationError(FusionError):
@@ -30,10 +30,6 @@ class Similarity:
 
     def apply(self, x: np.ndarray) -> np.ndarray:
         return self.scale * np.asarray(x) @ self.R.T + self.t
-
-    def apply_rotation(self, R: np.ndarray) -> np.ndarray:
-        """Camera-to-world rotations mapped to the new world."""
-        return self.R @ R
 
     def after(self, first: "Similarity") -> "Similarity":
         """This similarity applied after ``first``."""
@@ -84,22 +80,23 @@ def register(sfm_centres: np.ndarray, sfm_rotations: np.ndarray, gps: np.ndarray
     return similarity_from_points(a, b)
 
 
-def heading_scale_refinement(sfm_centres: np.ndarray, gps: np.ndarray) -> Similarity:
-    """The least-squares similarity from registered SfM centres to their GPS positions whose rotation
-    is about the vertical only: it corrects the heading, scale and position of a registration made
-    over a short baseline and keeps its vertical (a 2D GPS has no altitude to tell it).
+def fit_heading_scale(sfm_centres: np.ndarray, gps: np.ndarray, with_scale: bool = True) -> Similarity:
+    """The least-squares similarity (``with_scale=False``: rigid motion) from points a to points b
+    whose rotation is about the vertical only: it refits the heading, scale and position of a
+    registration made over a short baseline and keeps its vertical (a 2D GPS has no altitude to tell
+    it); the vertical offset is the mean one.
 
     Written by hand because it is the 2D case of Umeyama (1991) in closed form (yaw = atan2 of the
     summed cross and dot products), which also holds for a straight, collinear path, where a 3D
     solver leaves the roll about the path free."""
     a, b = np.asarray(sfm_centres, float), np.asarray(gps, float)
     if len(a) < 2 or not np.ptp(a[:, :2], axis=0).any():
-        raise RegistrationError("no horizontal motion to refine the registration with")
+        raise RegistrationError("no horizontal motion to fit a heading to")
     ac, bc = a[:, :2] - a[:, :2].mean(0), b[:, :2] - b[:, :2].mean(0)
     spread = float(np.sum(ac * ac))
     cross = float(np.sum(ac[:, 0] * bc[:, 1] - ac[:, 1] * bc[:, 0]))
     dot = float(np.sum(ac * bc))
     yaw = np.arctan2(cross, dot)
-    scale = np.hypot(cross, dot) / spread
+    scale = np.hypot(cross, dot) / spread if with_scale else 1.0
     R = Rotation.from_euler("z", yaw).as_matrix()
     return Similarity(float(scale), R, b.mean(0) - scale * R @ a.mean(0))

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
-from .errors import SingularSystemError
+from ..errors import SingularSystemError
 
 
 @dataclass(frozen=True)

@@ -32,26 +32,12 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from factors.projection import Calibration
-from fusion.geodesy import LocalFrame
 
-from .errors import InputError
+from ..errors import InputError
+from .geodesy import LocalFrame
 from .trajectory import Trajectory, read_tum, write_tum
 
 FORMAT_VERSION = 1
-
-
-@dataclass(frozen=True)
-class Camera:
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @property
-    def calibration(self) -> Calibration:
-        return Calibration(self.fx, self.fy, self.cx, self.cy)
 
 
 @dataclass(frozen=True)
@@ -99,7 +85,10 @@ class Truth:
 
 @dataclass(frozen=True)
 class Scenario:
-    camera: Camera
+    """A drive: what the camera and the GPS give (all a method reads), and the truth if known."""
+
+    calibration: Calibration  # pinhole of the undistorted pixels
+    image_size: tuple[int, int]  # (width, height), pixels
     frame_rate: float
     origin: LocalFrame
     config: dict
@@ -145,7 +134,8 @@ def write_scenario(directory: Path, scenario: Scenario) -> None:
     m = scenario.measurements
     meta = {
         "format_version": FORMAT_VERSION,
-        "camera": {k: getattr(scenario.camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")},
+        "camera": {"fx": scenario.calibration.fx, "fy": scenario.calibration.fy, "cx": scenario.calibration.cx,
+                   "cy": scenario.calibration.cy, "width": scenario.image_size[0], "height": scenario.image_size[1]},
         "frame_rate": scenario.frame_rate,
         "origin": scenario.origin.as_dict(),
         "seed": scenario.seed,
@@ -204,7 +194,9 @@ def read_scenario(directory: Path) -> Scenario:
     meta_path = directory / "scenario.json"
     try:
         meta = json.loads(meta_path.read_text())
-        camera = Camera(**{k: meta["camera"][k] for k in ("fx", "fy", "cx", "cy", "width", "height")})
+        camera = meta["camera"]
+        calibration = Calibration(*(float(camera[k]) for k in ("fx", "fy", "cx", "cy")))
+        image_size = (int(camera["width"]), int(camera["height"]))
         origin = LocalFrame(float(meta["origin"]["lat"]), float(meta["origin"]["lon"]), float(meta["origin"]["alt"]))
         frame_rate = float(meta["frame_rate"])
     except FileNotFoundError:
@@ -221,7 +213,7 @@ def read_scenario(directory: Path) -> Scenario:
                                                              "keyframe_quaternion")))
     gps = read_gps_csv(directory / "gps.csv")
     return Scenario(
-        camera=camera, frame_rate=frame_rate, origin=origin, config=meta.get("config", {}), seed=meta.get("seed"),
+        calibration=calibration, image_size=image_size, frame_rate=frame_rate, origin=origin, config=meta.get("config", {}), seed=meta.get("seed"),
         measurements=measurements,
         groundtruth=read_tum(directory / "groundtruth.tum") if (directory / "groundtruth.tum").exists() else None,
         gps_t=gps["t"].to_numpy(), gps_lat=gps["lat"].to_numpy(), gps_lon=gps["lon"].to_numpy(),

@@ -1,5 +1,6 @@
-"""A user's own sequence: image frames (or a video), a camera calibration and a GPS log, turned into
-the scenario directory every method runs on.
+"""The readers of a user's data: camera calibrations, GPS logs (CSV, NMEA, GPX), image frames (a
+directory or a video), frame times, TOML files; and a user's frames, calibration and GPS log turned
+into the scenario every method runs on.
 
 Calibration file (TOML)::
 
@@ -31,12 +32,11 @@ import numpy as np
 import pandas as pd
 
 from factors.projection import Calibration
-from fusion.frontend import FrontEnd, FrontEndConfig, FrontEndError
-from fusion.geodesy import LocalFrame
 
-from .errors import InputError
-from .scenario import Camera, Measurements, Scenario, read_gps_csv
-from .tomlfile import load_toml
+from ..errors import InputError
+from .frontend import FrontEnd, FrontEndConfig, FrontEndError
+from .geodesy import LocalFrame
+from .scenario import Measurements, Scenario, read_gps_csv
 
 log = logging.getLogger(__name__)
 
@@ -44,19 +44,24 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".pp
 GPS_FORMATS = ("csv", "nmea", "gpx")
 
 
+# --- TOML ------------------------------------------------------------------------------------------
+def load_toml(path: Path, what: str = "config file") -> dict:
+    """A TOML file (a config, a calibration) as a dict; a one-line InputError if unreadable."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such {what}")
+    try:
+        return tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
+
+
 # --- calibration ---------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class LensCalibration(Calibration):
-    """The pinhole intrinsics the SfM uses, and the lens distortion the front end removes."""
-
-    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # OpenCV k1, k2, p1, p2[, k3...]
-
-    @property
-    def K(self) -> np.ndarray:
-        return self.matrix()
-
-
-def read_calibration(path: Path) -> LensCalibration:
+def read_calibration(path: Path) -> Calibration:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such calibration file")
@@ -67,7 +72,7 @@ def read_calibration(path: Path) -> LensCalibration:
     first = text.split("\n", 1)[0].split()
     if text.lstrip().startswith("P0:") or (len(first) == 12 and _all_numbers(first)):
         return _kitti_calibration(path, text)
-    data = load_toml(path)
+    data = load_toml(path, "calibration file")
     missing = [k for k in ("fx", "fy", "cx", "cy") if k not in data]
     if missing:
         raise InputError(f"{path}: calibration is missing field(s) {', '.join(missing)} (needs fx, fy, cx, cy)")
@@ -81,16 +86,16 @@ def read_calibration(path: Path) -> LensCalibration:
                          f"got {len(distortion)}")
     if not all(math.isfinite(v) for v in (*values.values(), *distortion)) or values["fx"] <= 0 or values["fy"] <= 0:
         raise InputError(f"{path}: fx and fy must be positive and every value finite")
-    return LensCalibration(**values, distortion=distortion)
+    return Calibration(**values, distortion=distortion)
 
 
-def _kitti_calibration(path: Path, text: str) -> LensCalibration:
+def _kitti_calibration(path: Path, text: str) -> Calibration:
     line = next((ln for ln in text.splitlines() if ln.strip()), "")
     numbers = line.split(":", 1)[-1].split()
     if len(numbers) != 12 or not _all_numbers(numbers):
         raise InputError(f"{path}: a KITTI calib.txt needs 12 numbers on its P0 line")
     P = np.array(numbers, float).reshape(3, 4)
-    return LensCalibration(P[0, 0], P[1, 1], P[0, 2], P[1, 2])
+    return Calibration(P[0, 0], P[1, 1], P[0, 2], P[1, 2])
 
 
 def _all_numbers(words: list[str]) -> bool:
@@ -231,8 +236,10 @@ def frame_times(count: int, fps: float | None, start_time: float | None, times_f
         if not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
             raise InputError(f"{times_file}: times must be finite and strictly increasing")
         return times
-    if fps is None or not fps > 0:
+    if fps is None:
         raise InputError("the frame rate is unknown: give --fps (or --times)")
+    if not fps > 0:
+        raise InputError(f"the frame rate must be positive, got {fps:g}")
     if start_time is None:
         start_time = float(np.nanmin(gps["t"]))
         log.info("frames start at the first GPS fix, t = %.3f s (give --start-time to change)", start_time)
@@ -244,7 +251,7 @@ def image_scenario(frames: Frames, calibration: LensCalibration, gps: pd.DataFra
                    groundtruth=None, origin: LocalFrame | None = None) -> tuple[Scenario, float]:
     """The front end over the frames, and the scenario it makes; also returns the front end's images/s."""
     try:
-        tracks = FrontEnd(calibration.K, calibration.distortion, config, seed).add_all(frames, progress)
+        tracks = FrontEnd(calibration, config, seed).add_all(frames, progress)
     except FrontEndError as exc:
         raise InputError(f"{frames.path}: {exc}") from None
     width, height = tracks.image_size
@@ -257,7 +264,7 @@ def image_scenario(frames: Frames, calibration: LensCalibration, gps: pd.DataFra
     measurements = Measurements(keyframe_time=times[tracks.keyframe_frame], keyframe_frame=tracks.keyframe_frame,
                                 obs_keyframe=tracks.obs_keyframe, obs_track=tracks.obs_track, obs_uv=tracks.obs_uv)
     scenario = Scenario(
-        camera=Camera(calibration.fx, calibration.fy, calibration.cx, calibration.cy, width, height),
+        calibration=calibration.undistorted, image_size=(width, height),
         frame_rate=float(1.0 / np.median(np.diff(times))) if len(times) > 1 else 0.0, origin=origin,
         config={"source": str(frames.path), "front_end": asdict(config)},
         seed=seed, measurements=measurements, groundtruth=groundtruth,

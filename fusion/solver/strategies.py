@@ -1,0 +1,277 @@
+"""The three fusion bundle adjustments of Lhuillier (CVPR 2011): UBA, IBA and EBA.
+
+Each strategy is a frozen dataclass whose fields are its parameters (``dataclasses.asdict`` is the
+provenance of a result) and whose ``refine(problem)`` returns a ``FusionResult``. All three start from
+x*, the minimiser of e, and accept an output only if e(x) < e_t = e_t_ratio * e(x*) (Sec. 2.5).
+
+- UBA (Eq. 1) and IBA (Eq. 2, 6, 15-17) share the Levenberg-Marquardt loop of ``lm.py`` (Sec. 3.1:
+  accept on decrease, lambda / 10, else lambda * 10; the Sec. 4.1 listing's stop when the cost
+  decreases by less than 0.01 %); each supplies its cost and its step.
+- EBA (Eq. 8-14, 18-19) has its own loop, which follows the Sec. 4.2 listing line by line.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from ..errors import SingularSystemError
+from .costs import Barrier, PositionConstraint, SquaredGPSDistance
+from .lm import SLOW_CONVERGENCE, levenberg_marquardt
+from .models import State
+from .normal import NormalEquations, Step
+from .problem import FusionProblem, FusionResult, IterationRecord
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """Parameters shared by the three fusion BAs, with the paper's defaults (Sec. 4, 5.1)."""
+
+    e_t_ratio: float = 1.05**2  # e_t = 1.05^2 e(x*): a 5 % RMS increase is accepted (Sec. 5.1)
+    max_iterations: int = 4  # It_max (Sec. 5.2)
+    lambda_init: float = 1e-3  # initial LM damping (Sec. 4.1 listing)
+    lambda_factor: float = 10.0  # lambda / 10 on success, lambda * 10 on failure (Sec. 3.1)
+    min_decrease: float = SLOW_CONVERGENCE  # stop when a step gains less (listings: 0.9999 err < err')
+
+    name: ClassVar[str] = "strategy"
+    weight_parameter: ClassVar[str | None] = None  # the field scaling the weight of Eq. 22 (Table 4)
+
+    def __post_init__(self) -> None:
+        if not self.e_t_ratio >= 1.0:
+            raise ValueError(f"e_t_ratio must be >= 1 (e_t >= e(x*)), got {self.e_t_ratio}")
+        if self.max_iterations < 0 or self.lambda_init <= 0 or self.lambda_factor <= 1:
+            raise ValueError("need max_iterations >= 0, lambda_init > 0 and lambda_factor > 1")
+
+    def refine(self, problem: FusionProblem) -> FusionResult:
+        e_t = self.e_t_ratio * problem.e_star
+        c_star = problem.c()
+        if e_t <= problem.e_star:  # Sec. 5.1: e_t = e(x*) means GPS ignored
+            return _unchanged(self.name, problem, e_t, "e_t <= e(x*): GPS ignored (Sec. 5.1)")
+        if not np.any(c_star):
+            return _unchanged(self.name, problem, e_t, "cameras already at their GPS positions")
+        return self._refine(problem, e_t, c_star)
+
+    def _refine(self, problem: FusionProblem, e_t: float, c_star: np.ndarray) -> FusionResult:
+        raise NotImplementedError
+
+
+def _unchanged(name: str, problem: FusionProblem, e_t: float, reason: str, iterations: int = 0,
+               trace: list[IterationRecord] = (), **weights: float | None) -> FusionResult:
+    d = float(np.linalg.norm(problem.c()))
+    return FusionResult(
+        strategy=name, x=problem.x_star, e_star=problem.e_star, e_final=problem.e_star, e_t=e_t,
+        gps_distance_star=d, gps_distance_final=d, iterations=iterations, accepted=False,
+        reason=reason, trace=tuple(trace), _model=problem.model, **weights,
+    )
+
+
+def _accepted(name: str, problem: FusionProblem, x: State, e: float, e_t: float, iterations: int,
+              trace: list[IterationRecord], **extra: float | None) -> FusionResult:
+    return FusionResult(
+        strategy=name, x=x, e_star=problem.e_star, e_final=e, e_t=e_t,
+        gps_distance_star=float(np.linalg.norm(problem.c())),
+        gps_distance_final=float(np.linalg.norm(problem.c_of(x))),
+        iterations=iterations, accepted=True, trace=tuple(trace), _model=problem.model, **extra,
+    )
+
+
+def _on_x1(problem: FusionProblem, lin: NormalEquations, x1_vector: np.ndarray) -> Step:
+    """P^T v: a Step that is zero except on x1, where it is ``x1_vector``."""
+    reduced = np.zeros_like(lin.g.reduced)
+    reduced[problem.x1_index] = x1_vector
+    return Step(reduced, np.zeros_like(lin.g.points))
+
+
+@dataclass(frozen=True)
+class UBA(Strategy):
+    """Unconstrained fusion BA: minimise e_U(x) = e(x) + beta ||x1 - x1_gps||^2 (Eq. 1).
+
+    beta = beta_scale * e(x*) / ||c(x*)||^2 (Eq. 22: image and GPS terms equal at x*). The output is
+    discarded (x* returned, accepted = False) if e(x) >= e_t (Sec. 2.5)."""
+
+    beta_scale: float = 1.0
+    name: ClassVar[str] = "uba"
+    weight_parameter: ClassVar[str] = "beta_scale"
+
+    def _refine(self, problem, e_t, c_star):
+        gps = SquaredGPSDistance(self.beta_scale * problem.e_star / float(c_star @ c_star))
+
+        def cost(e, c):
+            return e + gps.value(c)
+
+        def step(lin, lam, e, c):
+            # (H_U + lam diag(H_U)) Delta = -g_U with H_U = H + 2 beta P^T P, g_U = g + 2 beta P^T c
+            gps_diag = _on_x1(problem, lin, gps.hessian_diagonal(c))
+            damping = lin.diagonal() * lam + gps_diag * (1.0 + lam)
+            return lin.solve(damping, -(lin.g + _on_x1(problem, lin, gps.gradient(c))))
+
+        x, e, iterations, trace = levenberg_marquardt(
+            problem.model, problem.x_star, problem.c_of, cost, step,
+            self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease)
+        if not any(r.accepted for r in trace):
+            return _unchanged(self.name, problem, e_t, "no step decreased e_U", iterations, trace, beta=gps.weight)
+        if not e < e_t:
+            return _unchanged(self.name, problem, e_t, f"e = {e:.6g} >= e_t = {e_t:.6g}: output discarded",
+                              iterations, trace, beta=gps.weight)
+        return _accepted(self.name, problem, x, e, e_t, iterations, trace, beta=gps.weight)
+
+
+@dataclass(frozen=True)
+class IBA(Strategy):
+    """Fusion BA with inequality constraint: minimise e_I(x) = gamma / (e_t - e(x)) + ||c(x)||^2 (Eq. 2).
+
+    gamma = gamma_scale * (e_t - e(x*)) ||c(x*)||^2 / 10 (Eq. 22). Gauss-Newton hessian of Eq. 6; the
+    dense rank-one term g~ g~^T is handled by Sherman-Morrison (Eq. 15-17): one factorisation, two
+    right-hand sides. Every accepted x has e(x) < e_t."""
+
+    gamma_scale: float = 1.0
+    name: ClassVar[str] = "iba"
+    weight_parameter: ClassVar[str] = "gamma_scale"
+
+    def _refine(self, problem, e_t, c_star):
+        barrier = Barrier(self.gamma_scale * (e_t - problem.e_star) * float(c_star @ c_star) / 10.0, e_t)
+        distance = SquaredGPSDistance(1.0)  # ||c||^2
+
+        def cost(e, c):
+            return barrier.value(e) + distance.value(c)
+
+        def step(lin, lam, e, c):
+            return iba_step(problem, lin, barrier, lam, e, c)
+
+        x, e, iterations, trace = levenberg_marquardt(
+            problem.model, problem.x_star, problem.c_of, cost, step,
+            self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease)
+        if not any(r.accepted for r in trace):
+            return _unchanged(self.name, problem, e_t, "no step decreased e_I within e < e_t", iterations, trace,
+                              gamma=barrier.gamma)
+        return _accepted(self.name, problem, x, e, e_t, iterations, trace, gamma=barrier.gamma)
+
+
+def iba_step(problem: FusionProblem, lin: NormalEquations, barrier: Barrier, lam: float, e: float,
+             c: np.ndarray) -> Step:
+    """Delta solving (H_I + lam diag(H_I)) Delta = -g_I by Eq. 15-17 (Sec. 4.1 listing)."""
+    s = barrier.gradient_scale(e)  # gamma / (e_t - e)^2
+    g_tilde = lin.g * barrier.rank_one_scale(e)  # Eq. 15
+    two_p = _on_x1(problem, lin, np.full(len(c), 2.0))  # diag(2 P^T P)
+    g_i = lin.g * s + _on_x1(problem, lin, 2.0 * c)  # Eq. 6
+    # H~ = s H + 2 P^T P + lam diag(s H + 2 P^T P + g~ g~^T); solved as s (H + damping / s)
+    damping = (two_p + (lin.diagonal() * s + two_p + g_tilde.square()) * lam) * (1.0 / s)
+    ab = lin.solve(damping, Step.stack([-g_i, g_tilde]) * (1.0 / s))
+    a, b = ab.column(0), ab.column(1)
+    return a - b * (g_tilde.dot(a) / (1.0 + g_tilde.dot(b)))  # Eq. 17
+
+
+@dataclass(frozen=True)
+class EBA(Strategy):
+    """Fusion BA with equality constraint c_alpha(x) = 0 by the reduction method (Sec. 3.4, 4.2).
+
+    Alternates E-iterations (decrease alpha with e < e_t, Eq. 12, 14, 18) and U-iterations
+    (decrease e at fixed alpha); Eq. 19 is solved once per damping for all tried alphas. No weight.
+    The final alpha measures the fusion: 0 = x1 on the GPS, 1 = GPS ignored."""
+
+    # E-iteration tries: delta in {alpha, alpha/2, ..., alpha/2^(tries-1)}. The Sec. 4.2 listing makes
+    # 10 tries (It2 < 10, down to alpha/2^9); its text says "..., alpha/2^10" (11): the listing is followed.
+    tries: int = 10
+    name: ClassVar[str] = "eba"
+
+    def _refine(self, problem, e_t, c_star):
+        return eba(problem, e_t, self.max_iterations, self.lambda_init, self.lambda_factor, self.tries,
+                   self.min_decrease)
+
+
+def eba(problem: FusionProblem, e_t: float, max_iterations: int, lambda_init: float,
+        lambda_factor: float, tries: int, min_decrease: float = SLOW_CONVERGENCE) -> FusionResult:
+    """The EBA listing of Sec. 4.2."""
+    model, x1 = problem.model, problem.x1_index
+    x = problem.x_star
+    err = problem.e_star  # err = e(x)
+    constraint = PositionConstraint(problem.c())  # c* = c(x)
+    lin = None  # UpdateD = 1
+    lam = lambda_init
+    alpha = alpha_old = 1.0  # alpha_old alternates E- and U-iterations
+    trace: list[IterationRecord] = []
+    it = 0
+    for it in range(1, max_iterations + 1):
+        if lin is None:  # derivative update
+            lin = model.linearize(x)
+            # right-hand sides of Eq. 19: (-g2, H21), one column of H per x1 coordinate
+            rhs = Step.stack([-lin.g] + [lin.column(i) for i in x1])
+        try:  # solve (H2 + lam diag(H2)) (Delta_2^a Delta_2^b) = (-g2 H21), x1 rows and columns removed
+            solution = lin.solve(lin.diagonal() * lam, rhs, frozen=x1)
+        except SingularSystemError:
+            trace.append(IterationRecord("U", False, err, err, lam, alpha, None))
+            lam *= lambda_factor
+            continue
+        delta_a = solution.column(0)
+        delta_b = Step(solution.reduced[:, 1:], solution.points[:, :, 1:])
+        c = problem.c_of(x)
+
+        # E-iteration: try to decrease alpha with bounded e
+        if 0 < alpha and alpha_old == alpha:
+            alpha_try = 0.0
+            for _ in range(tries):
+                c_alpha = constraint(c, alpha_try)
+                delta = delta_a + delta_b.combine(c_alpha)  # Delta_2 = Delta_2^a + Delta_2^b c_alpha
+                delta.reduced[x1] = -c_alpha  # Delta_1 = -c_alpha(x) (Eq. 9)
+                candidate = model.retract(x, delta)
+                err_try = model.error(candidate)
+                if err_try < e_t:  # Eq. 12
+                    break
+                alpha_try = 0.5 * (alpha + alpha_try)
+            else:
+                candidate = None
+            if candidate is not None:
+                alpha_old, alpha = alpha, alpha_try
+                x, err, lin = candidate, err_try, None
+                c_alpha_norm = float(np.linalg.norm(constraint(problem.c_of(x), alpha)))
+                trace.append(IterationRecord("E", True, err, err, lam, alpha, c_alpha_norm))
+                continue
+
+        # U-iteration: try to decrease e without decreasing alpha
+        candidate = model.retract(x, delta_a)  # Delta = (0, Delta_2^a)
+        err_try = model.error(candidate)
+        if err_try < err:
+            x = candidate
+            c_alpha_norm = float(np.linalg.norm(constraint(problem.c_of(x), alpha)))
+            trace.append(IterationRecord("U", True, err_try, err_try, lam, alpha, c_alpha_norm))
+            if alpha == 0 and (1.0 - min_decrease) * err < err_try:
+                err = err_try
+                break
+            alpha_old, err, lin = alpha, err_try, None
+            lam /= lambda_factor
+        else:
+            trace.append(IterationRecord("U", False, err, err, lam, alpha, None))
+            lam *= lambda_factor
+
+    if not any(r.accepted for r in trace):
+        return _unchanged("eba", problem, e_t, "no E- or U-iteration succeeded", it, trace, alpha=1.0)
+    return _accepted("eba", problem, x, err, e_t, it, trace, alpha=alpha)
+
+
+STRATEGIES: dict[str, type[Strategy]] = {cls.name: cls for cls in (UBA, IBA, EBA)}
+
+
+def make_strategy(name: str, weight_scale: float = 1.0, **params: float | int) -> Strategy:
+    """``make_strategy("iba", weight_scale=2.0)``: the named strategy with its Eq. 22 weight scaled
+    (UBA's beta, IBA's gamma; EBA has none) and any other parameters."""
+    try:
+        cls = STRATEGIES[name.lower()]
+    except KeyError:
+        raise ValueError(f"unknown strategy {name!r}; choose one of {sorted(STRATEGIES)}") from None
+    if weight_scale != 1.0:
+        if cls.weight_parameter is None:
+            raise ValueError(f"{cls.name} has no weight to scale (weight_scale={weight_scale:g})")
+        if cls.weight_parameter in params:
+            raise ValueError(f"give weight_scale or {cls.weight_parameter}, not both")
+        params[cls.weight_parameter] = weight_scale
+    return cls(**params)
+
+
+def refine(problem: FusionProblem, strategy: str, **params: float | int) -> FusionResult:
+    """``refine(problem, "eba", max_iterations=4)``: the named strategy with the given parameters."""
+    return make_strategy(strategy, **params).refine(problem)
