@@ -16,7 +16,7 @@ import logging
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -182,8 +182,8 @@ def runs_table(specs: list[RunSpec], summaries: dict[str, dict], scenario_hash: 
     for spec in specs:
         s = summaries[spec.name]
         v = s["versions"]
-        ratio = image_ratio(out, spec.name, spec.k) if spec.method in FUSION_METHODS and RunSpec("sfm", spec.k).name in names \
-            else np.array([np.nan])
+        has_reference = spec.method in FUSION_METHODS and RunSpec("sfm", spec.k).name in names
+        ratio = image_ratio(out, spec.name, spec.k) if has_reference else np.array([np.nan])
         rows.append({
             "run": spec.name, **asdict(spec),
             "m_gps": s["location_error_gps_m"]["mean"], "max_gps": s["location_error_gps_m"]["max"],
@@ -223,8 +223,11 @@ def figures(out: Path, scenario, config: ReproduceConfig) -> list[str]:
     tracks = {m: _keyframes(out, RunSpec(m, k_main).name)[["x", "y", "z"]].to_numpy()
               for m in config.methods if m not in ("sfm",)}
     tracks["gt"] = gt
-    top_view(out / "topview.png", {**tracks, "sfm": _keyframes(out, RunSpec("sfm", k_main).name)[["x", "y", "z"]].to_numpy()}
-             if "sfm" in config.methods else tracks, title="all methods, whole drive")
+    if "sfm" in config.methods:
+        tracks_with_sfm = {**tracks, "sfm": _keyframes(out, RunSpec("sfm", k_main).name)[["x", "y", "z"]].to_numpy()}
+    else:
+        tracks_with_sfm = tracks
+    top_view(out / "topview.png", tracks_with_sfm, title="all methods, whole drive")
     written.append("topview.png")
     # Fig. 2: a local view where the drive turns sharply
     heading = np.unwrap(np.arctan2(np.gradient(gt[:, 1]), np.gradient(gt[:, 0])))

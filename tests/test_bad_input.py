@@ -12,7 +12,7 @@ from benchmarks.cli import main
 from benchmarks.simulate import SimulationConfig, simulate
 from fusion import InputError
 from fusion.sequence.inputs import read_calibration, read_gps_log
-from fusion.sequence.scenario import read_gps_csv, read_scenario, write_scenario
+from fusion.sequence.scenario import read_gps_csv, write_scenario
 from fusion.sequence.trajectory import read_kitti_poses, read_tum
 
 JUNK = bytes(range(256)) * 4

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from benchmarks.cli import main
-from benchmarks.reproduce import ReproduceConfig, check, plan, reproduce
+from benchmarks.reproduce import ReproduceConfig, plan, reproduce
 from benchmarks.simulate import SimulationConfig, simulate
 from fusion.sequence.scenario import write_scenario
 

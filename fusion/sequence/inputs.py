@@ -246,7 +246,7 @@ def frame_times(count: int, fps: float | None, start_time: float | None, times_f
     return start_time + np.arange(count) / fps
 
 
-def image_scenario(frames: Frames, calibration: LensCalibration, gps: pd.DataFrame, times: np.ndarray,
+def image_scenario(frames: Frames, calibration: Calibration, gps: pd.DataFrame, times: np.ndarray,
                    config: FrontEndConfig = FrontEndConfig(), seed: int = 0, progress=None,
                    groundtruth=None, origin: LocalFrame | None = None) -> tuple[Scenario, float]:
     """The front end over the frames, and the scenario it makes; also returns the front end's images/s."""
