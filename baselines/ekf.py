@@ -71,6 +71,9 @@ class EKFEstimator:
     def rotations(self) -> None:
         return None
 
+    def final_map(self) -> None:
+        return None  # a filter of positions: no points
+
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t0 = time.perf_counter()
         report = self.front.add_keyframe(keyframe)

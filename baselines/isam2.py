@@ -1,17 +1,24 @@
-"""iSAM2 baseline: the same keyframes and reprojection factors as the SfM, plus GPS factors, smoothed
-incrementally over the whole sequence (no window), as a GTSAM user would build it.
+"""Smoother baselines on the same keyframes and reprojection factors as the SfM, plus GPS factors, as a
+GTSAM user would build them:
 
-The SfM front end (``fusion.sfm``) gives data association and initial values: each new keyframe's
-pose by P3P RANSAC, its new points by triangulation and their refinement by the local BA. Only
-well-conditioned points enter the graph (three views, a 2 degree triangulation angle), each weakly
-anchored (a 100 m prior): iSAM2 throws ``IndeterminantLinearSystemException`` on forward motion
-otherwise (docs/facts.md). At the registration in the GPS frame (Sec. 5.1) the map so far
-becomes iSAM2's first update, then every keyframe adds its projection factors (Huber-robust, 1 px),
-a ``GPSFactor`` (Gaussian, no gating) and a weak motion prior. iSAM2's current
-estimate of the recent keyframes and points is written back to the front end, so that tracking
-continues in the GPS-corrected frame. If an update still fails, iSAM2 is rebuilt from all earlier
-factors at the front end's values, without that keyframe's new points and without the point the
-exception names (logged; status "recovered")."""
+- ``ISAM2Estimator`` ("isam2"): iSAM2 over the whole sequence (no window), the upper reference;
+- ``FixedLagEstimator`` ("isam2-window"): GTSAM's ``IncrementalFixedLagSmoother`` over exactly the
+  fusion window: the k most recent keyframes, their points and reprojection factors, the GPS
+  factor of each keyframe as it arrives; older keyframes (and points seen only by them) are
+  marginalised.
+
+The SfM front end (``fusion.sequence.sfm``) gives data association and initial values: each new
+keyframe's pose by P3P RANSAC, its new points by triangulation and their refinement by the local BA.
+Only well-conditioned points enter the graph (three views, a 2 degree triangulation angle), each
+weakly anchored (a 100 m prior): iSAM2 throws ``IndeterminantLinearSystemException`` on forward
+motion otherwise (docs/facts.md). At the registration in the GPS frame (Sec. 5.1) the map so far
+(the last k keyframes for the window) becomes the first update, then every keyframe adds its
+projection factors (Huber-robust, 1 px), a ``GPSFactor`` (Gaussian, no gating) and a weak motion
+prior. The current estimate of the recent keyframes and points is written back to the front end, so
+that tracking continues in the GPS-corrected frame. If an update still fails, the smoother is
+rebuilt without that keyframe's new points and without the point the exception names (logged;
+status "recovered"): iSAM2 from all earlier factors, the window from its keyframes at the front
+end's values."""
 
 from __future__ import annotations
 
@@ -26,48 +33,42 @@ from gtsam.symbol_shorthand import L, X
 
 from factors.projection import Calibration
 from fusion.sequence.pipeline import FusionPipeline, Keyframe, KeyframeReport, KeyframeStatus, PipelineConfig
-from fusion.sequence.sfm import triangulation_angle
+from fusion.sequence.sfm import SfMMap, triangulation_angle
 
 log = logging.getLogger(__name__)
 
 MIN_ANGLE_DEG = 2.0  # points enter the graph with three views and this triangulation angle at least
 POINT_ANCHOR_SIGMA = 100.0  # m: a prior on each point at its triangulation, too weak to bias it
 MOTION_PRIOR_SIGMAS = (0.1, 10.0)  # rad, m: between consecutive keyframes; negligible next to the images
+FIRST_POSE_SIGMAS = (0.01, 1.0)  # rad, m: the prior on the first keyframe of the first update (gauge)
 MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fails
 
 
-class ISAM2Estimator:
-    name = "isam2"
+class _Smoother:
+    """What both smoothers share: the front end, the factors of a keyframe, the write-back."""
 
-    def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
-                 seed: int = 0, relinearize_threshold: float = 1.0, relinearize_skip: int = 50,
-                 partial_relinearization: bool = True):
-        """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it)."""
+    name = "smoother"
+
+    def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig, seed: int):
         # one frame for the whole drive: neither re-registered nor refit
         front_config = replace(config, reregister_after_restart=False, refit_distance=0.0)
-        self.front = FusionPipeline(calibration, None, front_config, seed, name="isam2-front")
+        self.front = FusionPipeline(calibration, None, front_config, seed, name=f"{self.name}-front")
         self.calibration = calibration.undistorted.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
                                                     gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))
         # Gaussian GPS factors: a Huber kernel bounds a multipath jump's pull (45 m jump: 5.9 m mean
         # error instead of 19 m) but lets the monocular scale run off when the GPS disagrees for
         # long (a 1 s clock offset: 139 m instead of 9.7 m). The fusion pipeline's gate
-        # (fusion.pipeline.GPSGate) brought the jump to 5.0 m too, but after a turn in place it refused
-        # the GPS that iSAM2 needed to recover its heading (800 m mean error instead of 4.2 m): no gating
+        # (fusion.sequence.pipeline.GPSGate) brought the jump to 5.0 m too, but after a turn in place it
+        # refused the GPS that iSAM2 needed to recover its heading (800 m mean error instead of 4.2 m)
         self.gps_noise = gtsam.noiseModel.Isotropic.Sigma(3, gps_sigma)
         self.point_anchor = gtsam.noiseModel.Isotropic.Sigma(3, POINT_ANCHOR_SIGMA)
         self.motion_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, MOTION_PRIOR_SIGMAS[0]),
                                                                    np.full(3, MOTION_PRIOR_SIGMAS[1])])
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = relinearize_skip
-        # check relinearisation top-down from the cliques this update touched, not over every variable:
-        # the periodic relinearisation then costs what the recent change needs, not the map's size
-        params.enablePartialRelinearizationCheck = partial_relinearization
-        self.params = params
-        self.isam: gtsam.ISAM2 | None = None
+        self.first_pose_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, FIRST_POSE_SIGMAS[0]),
+                                                                       np.full(3, FIRST_POSE_SIGMAS[1])])
         self.in_graph_points: set[int] = set()
-        self.all_factors = gtsam.NonlinearFactorGraph()  # for a rebuild after a failed update
+        self.started = False
         self.update_seconds: list[float] = []
 
     # --- Estimator -------------------------------------------------------------------------------
@@ -75,23 +76,31 @@ class ISAM2Estimator:
         self._refresh_all()
         return self.front.positions()
 
-    @property
-    def registrations(self) -> list[dict]:
-        return self.front.registrations
-
     def rotations(self) -> np.ndarray:
         self._refresh_all()
         return self.front.rotations()
 
+    @property
+    def registrations(self) -> list[dict]:
+        return self.front.registrations
+
+    def final_map(self) -> SfMMap:
+        """The smoother's own map: the points it estimated (the others never entered its graph)."""
+        self._refresh_all()
+        return self.front.sfm.final_map(self._estimated_points())
+
+    def _estimated_points(self) -> set[int]:
+        return self.in_graph_points
+
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t0 = time.perf_counter()
-        front = self.front
-        report = front.add_keyframe(keyframe)
+        report = self.front.add_keyframe(keyframe)
         j = keyframe.index
         t1 = time.perf_counter()
-        if front.registration is not None:
-            if self.isam is None:
+        if self.front.registration is not None:
+            if not self.started:
                 self._start(j)
+                self.started = True
                 report.status = KeyframeStatus.REGISTERED
             elif report.status == KeyframeStatus.FAILED:  # the held pose enters, tied by the motion prior alone
                 self._update(j, keyframe)
@@ -101,52 +110,40 @@ class ISAM2Estimator:
         report.seconds = time.perf_counter() - t0
         return report
 
-    # --- iSAM2 ------------------------------------------------------------------------------------
-    def _start(self, j: int) -> None:
-        """The first update: every posed keyframe so far, its points and GPS, a prior on keyframe 0."""
+    # --- the factors of a keyframe ------------------------------------------------------------------
+    def _pose(self, k: int) -> gtsam.Pose3:
         sfm = self.front.sfm
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        for k in range(j + 1):
-            values.insert(X(k), gtsam.Pose3(gtsam.Rot3(sfm.R[k]), sfm.t[k]))
-            self._add_gps(graph, k)
-        graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)),
-                                         gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.01), np.full(3, 1.0)])))
-        for k in range(j + 1):
-            self._add_observations(graph, values, k)
-        self._commit(graph, values)
-
-    def _update(self, j: int, keyframe: Keyframe) -> KeyframeStatus:
-        sfm = self.front.sfm
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        values.insert(X(j), gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j]))
-        self._add_gps(graph, j)
-        # a weak motion prior (the front end's relative pose) keeps a keyframe with few or no points
-        # well-posed, e.g. while the front end re-initialises after losing the map
-        graph.add(gtsam.BetweenFactorPose3(X(j - 1), X(j), gtsam.Pose3(gtsam.Rot3(sfm.R[j - 1]), sfm.t[j - 1])
-                                           .between(gtsam.Pose3(gtsam.Rot3(sfm.R[j]), sfm.t[j])), self.motion_prior))
-        self._add_observations(graph, values, j)
-        status = KeyframeStatus.FUSED if keyframe.gps is not None else KeyframeStatus.NO_GPS
-        if not self._commit(graph, values):
-            status = KeyframeStatus.RECOVERED
-        self._write_back(j)
-        return status
+        return gtsam.Pose3(gtsam.Rot3(sfm.R[k]), sfm.t[k])
 
     def _add_gps(self, graph: gtsam.NonlinearFactorGraph, k: int) -> None:
         gps = self.front.gps[k]
         if gps is not None:
             graph.add(gtsam.GPSFactor(X(k), gps, self.gps_noise))
 
-    def _add_observations(self, graph, values, k: int) -> None:
+    def _keyframe_factors(self, j: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, set[int]]:
+        """Keyframe j's pose, GPS factor, motion prior and observations; also the points it sees."""
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        values.insert(X(j), self._pose(j))
+        self._add_gps(graph, j)
+        # a weak motion prior (the front end's relative pose) keeps a keyframe with few or no points
+        # well-posed, e.g. while the front end re-initialises after losing the map
+        graph.add(gtsam.BetweenFactorPose3(X(j - 1), X(j), self._pose(j - 1).between(self._pose(j)), self.motion_prior))
+        seen = self._add_observations(graph, values, j, self._first_keyframe(j))
+        return graph, values, seen
+
+    def _add_observations(self, graph, values, k: int, first: int) -> set[int]:
         """Projection factors of keyframe k's inlier observations of well-conditioned points; a point
-        enters the graph with all its inlier views at once (never with a single one)."""
+        enters the graph with all its inlier views from keyframe ``first`` on at once (never with a
+        single one). Returns the points keyframe k observes in the graph."""
         sfm = self.front.sfm
         o = sfm.obs[k]
+        seen = set()
         for i in np.flatnonzero((o.point >= 0) & o.inlier):
             p = int(o.point[i])
-            if not sfm.alive[p]:
+            if not sfm.alive[p] or not self._observable(p):
                 continue
             if p not in self.in_graph_points:
-                views = self._views(p, k)
+                views = self._views(p, k, first)
                 if len(views) < 3 or triangulation_angle(sfm.points[p], sfm.t[views[0][0]],
                                                          sfm.t[views[-1][0]]) < MIN_ANGLE_DEG:
                     continue  # ill-conditioned: kept out of the graph
@@ -160,22 +157,95 @@ class ISAM2Estimator:
                                                                    self.calibration))
             else:
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(o.uv[i], self.pixel, X(k), L(p), self.calibration))
+            seen.add(p)
+        return seen
 
-    def _views(self, p: int, k: int) -> list[tuple[int, int]]:
+    def _views(self, p: int, k: int, first: int) -> list[tuple[int, int]]:
         sfm = self.front.sfm
         out = []
-        for kk in range(max(0, k - sfm.config.max_track_span + 1), k + 1):
+        for kk in range(max(first, k - sfm.config.max_track_span + 1), k + 1):
             o = sfm.obs[kk]
             hit = np.flatnonzero((o.point == p) & o.inlier)
             out.extend((kk, int(i)) for i in hit)
         return out
+
+    def _write_back(self, j: int, estimate_pose, estimate_point, exists) -> None:
+        """The smoother's estimate of the recent keyframes and their points into the front end's map."""
+        sfm = self.front.sfm
+        for k in range(max(0, j - sfm.config.N), j + 1):
+            if exists(X(k)):
+                pose = estimate_pose(X(k))
+                sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
+        for k in range(max(0, j - 2), j + 1):
+            o = sfm.obs[k]
+            for p in np.unique(o.point[o.point >= 0]):
+                if int(p) in self.in_graph_points and exists(L(int(p))):
+                    sfm.set_point(p, estimate_point(L(int(p))))
+
+    # --- what each smoother does ------------------------------------------------------------------
+    def _first_keyframe(self, j: int) -> int:
+        raise NotImplementedError
+
+    def _observable(self, p: int) -> bool:
+        return True
+
+    def _start(self, j: int) -> None:
+        raise NotImplementedError
+
+    def _update(self, j: int, keyframe: Keyframe) -> KeyframeStatus:
+        raise NotImplementedError
+
+    def _refresh_all(self) -> None:
+        raise NotImplementedError
+
+
+class ISAM2Estimator(_Smoother):
+    """iSAM2 over the whole sequence: every keyframe since the registration stays a variable."""
+
+    name = "isam2"
+
+    def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
+                 seed: int = 0, relinearize_threshold: float = 1.0, relinearize_skip: int = 50,
+                 partial_relinearization: bool = True):
+        """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it)."""
+        super().__init__(calibration, gps_sigma, config, seed)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(relinearize_threshold)
+        params.relinearizeSkip = relinearize_skip
+        # check relinearisation top-down from the cliques this update touched, not over every variable:
+        # the periodic relinearisation then costs what the recent change needs, not the map's size
+        params.enablePartialRelinearizationCheck = partial_relinearization
+        self.params = params
+        self.isam: gtsam.ISAM2 | None = None
+        self.all_factors = gtsam.NonlinearFactorGraph()  # for a rebuild after a failed update
+
+    def _first_keyframe(self, j: int) -> int:
+        return 0
+
+    def _start(self, j: int) -> None:
+        """The first update: every posed keyframe so far, its points and GPS, a prior on keyframe 0."""
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for k in range(j + 1):
+            values.insert(X(k), self._pose(k))
+            self._add_gps(graph, k)
+        graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), self.first_pose_prior))
+        for k in range(j + 1):
+            self._add_observations(graph, values, k, 0)
+        self._commit(graph, values)
+
+    def _update(self, j: int, keyframe: Keyframe) -> KeyframeStatus:
+        graph, values, _ = self._keyframe_factors(j)
+        status = KeyframeStatus.FUSED if keyframe.gps is not None else KeyframeStatus.NO_GPS
+        if not self._commit(graph, values):
+            status = KeyframeStatus.RECOVERED
+        self._write_back(j, self.isam.calculateEstimatePose3, self.isam.calculateEstimatePoint3, self.isam.valueExists)
+        return status
 
     def _commit(self, graph, values) -> bool:
         """iSAM2 update; on failure, iSAM2 is rebuilt from all earlier factors plus this batch's pose
         factors at the front end's current values, without this keyframe's new points nor any point
         the failure names (repeated while iSAM2 names another one)."""
         t0 = time.perf_counter()
-        new_points = {int(gtsam.Symbol(k).index()) for k in values.keys() if gtsam.Symbol(k).chr() == ord("l")}
         try:
             if self.isam is None:
                 self.isam = gtsam.ISAM2(self.params)
@@ -183,10 +253,9 @@ class ISAM2Estimator:
             self.all_factors.push_back(graph)
             ok = True
         except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
-            log.warning("iSAM2 update failed (%s): rebuilt without this keyframe's new points",
-                        " ".join(str(exc).split())[:80])
+            log.warning("iSAM2 update failed (%s): rebuilt without this keyframe's new points", _brief(exc))
             self.all_factors.push_back(graph)
-            self._rebuild(new_points | _named_points(exc))
+            self._rebuild(_new_points(values) | _named_points(exc))
             ok = False
         self.update_seconds.append(time.perf_counter() - t0)
         return ok
@@ -194,50 +263,30 @@ class ISAM2Estimator:
     def _rebuild(self, drop: set[int]) -> None:
         for _ in range(MAX_REBUILDS):
             self.in_graph_points -= drop
-            kept = gtsam.NonlinearFactorGraph()
-            for i in range(self.all_factors.size()):
-                factor = self.all_factors.at(i)
-                if not any(gtsam.Symbol(k).chr() == ord("l") and int(gtsam.Symbol(k).index()) in drop
-                           for k in factor.keys()):
-                    kept.add(factor)
-            self.all_factors = kept
+            self.all_factors = _without_points(self.all_factors, drop)
             try:
                 self.isam = gtsam.ISAM2(self.params)
-                self.isam.update(self.all_factors, self._map_values())
+                self.isam.update(self.all_factors, self._map_values(self.all_factors))
                 return
             except RuntimeError as exc:
                 named = _named_points(exc) - drop
                 if not named:
-                    raise RuntimeError(f"iSAM2 cannot be rebuilt: {' '.join(str(exc).split())[:120]}") from None
+                    raise RuntimeError(f"iSAM2 cannot be rebuilt: {_brief(exc, 120)}") from None
                 log.warning("iSAM2 rebuild failed near point(s) %s: dropped", sorted(named))
                 drop = named
         raise RuntimeError(f"iSAM2 cannot be rebuilt after dropping points {MAX_REBUILDS} times")
 
-    def _map_values(self) -> gtsam.Values:
+    def _map_values(self, factors: gtsam.NonlinearFactorGraph) -> gtsam.Values:
         sfm = self.front.sfm
         values = gtsam.Values()
-        keys = set(self.all_factors.keyVector())
+        keys = set(factors.keyVector())
         for k in range(sfm.n_keyframes):
             if X(k) in keys:
-                values.insert(X(k), gtsam.Pose3(gtsam.Rot3(sfm.R[k]), sfm.t[k]))
+                values.insert(X(k), self._pose(k))
         for p in self.in_graph_points:
             if L(p) in keys:
                 values.insert(L(p), sfm.points[p])
         return values
-
-    def _write_back(self, j: int) -> None:
-        """iSAM2's estimate of the recent keyframes and their points into the front end's map."""
-        sfm = self.front.sfm
-        lo = max(0, j - sfm.config.N)
-        for k in range(lo, j + 1):
-            if self.isam.valueExists(X(k)):
-                pose = self.isam.calculateEstimatePose3(X(k))
-                sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
-        for k in range(max(0, j - 2), j + 1):
-            o = sfm.obs[k]
-            for p in np.unique(o.point[o.point >= 0]):
-                if int(p) in self.in_graph_points:
-                    sfm.set_point(p, self.isam.calculateEstimatePoint3(L(int(p))))
 
     def _refresh_all(self) -> None:
         if self.isam is None:
@@ -248,6 +297,147 @@ class ISAM2Estimator:
             if estimate.exists(X(k)):
                 pose = estimate.atPose3(X(k))
                 sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
+        index, xyz = _points_of(estimate)
+        sfm.set_points(index, xyz)
+
+
+class FixedLagEstimator(_Smoother):
+    """GTSAM's ``IncrementalFixedLagSmoother`` over the fusion window: the k most recent keyframes
+    (timestamps are keyframe indices, lag k - 1) and the points they see; a point is re-stamped
+    whenever a keyframe observes it, so that it leaves the window with its last observer (points
+    seen after their first keyframe left are kept). A marginalised keyframe keeps the last estimate
+    it had in the window (written back to the front end on every update)."""
+
+    name = "isam2-window"
+
+    def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
+                 seed: int = 0, relinearize_threshold: float = 1.0, relinearize_skip: int = 10):
+        """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it)."""
+        super().__init__(calibration, gps_sigma, config, seed)
+        self.lag = float(config.k - 1)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(relinearize_threshold)
+        params.relinearizeSkip = relinearize_skip
+        self.params = params
+        self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
+        self.last_seen: dict[int, int] = {}  # point -> the newest keyframe observing it
+        self.estimated: set[int] = set()  # every point the window has estimated (marginalised ones too)
+        self.variables: list[tuple[int, int]] = []  # (poses, points) in the smoother after each update
+
+    def _first_keyframe(self, j: int) -> int:
+        return max(0, j - int(self.lag))
+
+    def _observable(self, p: int) -> bool:
+        """A point already in the graph can take new factors while it is still in the window."""
+        return p not in self.in_graph_points or p in self.last_seen
+
+    def _start(self, j: int) -> None:
+        """The window's first update: its keyframes, their GPS, points and a prior on its oldest
+        keyframe (the gauge; later, marginalisation carries it)."""
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, self.params)
+        self._commit(j, *self._window_factors(j, set()))
+
+    def _window_factors(self, j: int, drop: set[int]) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, dict]:
+        """Everything of the window ending at keyframe j at the front end's values, without ``drop``."""
+        first = self._first_keyframe(j)
+        self.in_graph_points, self.last_seen = set(drop), {}  # the dropped points do not enter
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        for k in range(first, j + 1):
+            values.insert(X(k), self._pose(k))
+            stamps[X(k)] = float(k)
+            self._add_gps(graph, k)
+            if k > first:
+                graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), self._pose(k - 1).between(self._pose(k)),
+                                                   self.motion_prior))
+        graph.add(gtsam.PriorFactorPose3(X(first), self._pose(first), self.first_pose_prior))
+        for k in range(first, j + 1):
+            for p in self._add_observations(graph, values, k, first):
+                stamps[L(p)] = float(k)
+                self.last_seen[p] = k
+        self.in_graph_points -= drop  # they may enter again later, as new points
+        self.estimated -= drop
+        return graph, values, stamps
+
+    def _update(self, j: int, keyframe: Keyframe) -> KeyframeStatus:
+        graph, values, seen = self._keyframe_factors(j)
+        stamps = {X(j): float(j)}
+        for p in seen:
+            stamps[L(p)] = float(j)
+            self.last_seen[p] = j
+        status = KeyframeStatus.FUSED if keyframe.gps is not None else KeyframeStatus.NO_GPS
+        if not self._commit(j, graph, values, stamps):
+            status = KeyframeStatus.RECOVERED
+        return status
+
+    def _commit(self, j: int, graph, values, stamps) -> bool:
+        """One smoother update, then the window's estimate written back; on failure the window is
+        rebuilt at the front end's values without this keyframe's new points nor the named ones."""
+        t0 = time.perf_counter()
+        try:
+            self.smoother.update(graph, values, stamps)
+            ok = True
+        except RuntimeError as exc:  # IndeterminantLinearSystemException and friends
+            log.warning("fixed-lag update failed (%s): window rebuilt without this keyframe's new points", _brief(exc))
+            self._rebuild(j, _new_points(values) | _named_points(exc))
+            ok = False
+        cutoff = j - self.lag
+        self.estimated |= self.in_graph_points
+        self.last_seen = {p: k for p, k in self.last_seen.items() if k >= cutoff}
+        estimate = self.smoother.calculateEstimate()
+        keys = np.array(estimate.keys(), dtype=np.uint64) >> np.uint64(56)
+        self.variables.append((int(np.sum(keys == ord("x"))), int(np.sum(keys == ord("l")))))  # (poses, points)
+        sfm = self.front.sfm
+        for k in range(self._first_keyframe(j), j + 1):  # the window; what leaves it keeps its last estimate
+            if estimate.exists(X(k)):
+                pose = estimate.atPose3(X(k))
+                sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
+        sfm.set_points(*_points_of(estimate))
+        self.update_seconds.append(time.perf_counter() - t0)
+        return ok
+
+    def _rebuild(self, j: int, drop: set[int]) -> None:
+        for _ in range(MAX_REBUILDS):
+            self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, self.params)
+            try:
+                self.smoother.update(*self._window_factors(j, drop))
+                return
+            except RuntimeError as exc:
+                named = _named_points(exc) - drop
+                if not named:
+                    raise RuntimeError(f"the fixed-lag smoother cannot be rebuilt: {_brief(exc, 120)}") from None
+                log.warning("fixed-lag rebuild failed near point(s) %s: dropped", sorted(named))
+                drop = drop | named
+        raise RuntimeError(f"the fixed-lag smoother cannot be rebuilt after dropping points {MAX_REBUILDS} times")
+
+    def _refresh_all(self) -> None:
+        pass  # every keyframe's estimate was written back while it was in the window
+
+    def _estimated_points(self) -> set[int]:
+        return self.estimated
+
+
+def _points_of(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """The point indices and positions (n, 3) of every L(p) in ``values`` (the only Point3 values)."""
+    keys = np.array(values.keys(), dtype=np.uint64)
+    is_point = (keys >> np.uint64(56)) == ord("l")
+    return (keys[is_point] & np.uint64((1 << 56) - 1)).astype(np.int64), gtsam.utilities.extractPoint3(values)
+
+
+def _without_points(factors: gtsam.NonlinearFactorGraph, drop: set[int]) -> gtsam.NonlinearFactorGraph:
+    kept = gtsam.NonlinearFactorGraph()
+    for i in range(factors.size()):
+        factor = factors.at(i)
+        if not any(gtsam.Symbol(k).chr() == ord("l") and int(gtsam.Symbol(k).index()) in drop for k in factor.keys()):
+            kept.add(factor)
+    return kept
+
+
+def _new_points(values: gtsam.Values) -> set[int]:
+    return {int(gtsam.Symbol(k).index()) for k in values.keys() if gtsam.Symbol(k).chr() == ord("l")}
+
+
+def _brief(exc: Exception, length: int = 80) -> str:
+    return " ".join(str(exc).split())[:length]
 
 
 def _named_points(exc: Exception) -> set[int]:

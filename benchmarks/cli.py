@@ -192,10 +192,44 @@ def cmd_reproduce(args) -> None:
         print(f"reference results updated in {target}/")
 
 
+def cmd_study(args) -> None:
+    from .study import load_study_config, study
+
+    def names(text: str | None, what: str) -> list[str] | None:
+        if text is None:
+            return None
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        if not items:
+            raise InputError(f"--{what}: expected NAME[,NAME...], got {text!r}")
+        return items
+
+    if args.seeds is not None and args.seeds < 1:
+        raise InputError(f"--seeds must be at least 1, got {args.seeds}")
+    try:
+        k = None if args.k is None else [int(v) for v in names(args.k, "k")]
+    except ValueError:
+        raise InputError(f"--k: expected window sizes K[,K...], got {args.k!r}") from None
+    config = load_study_config(args.config, args.quick, args.seeds, names(args.drives, "drives"),
+                               names(args.methods, "methods"), k)
+    jobs = args.jobs or max(1, os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    with _progress("runs") as bar:  # on a terminal a bar, otherwise a line per finished run
+        written = study(args.out, config, jobs, args.dask_scheduler, report=lambda line: print(line, flush=True),
+                        progress=bar if bar.bar is not None else None, data=args.data)
+    print(f"study finished in {time.perf_counter() - t0:.0f} s; wrote to {args.out}/: {', '.join(written)}, "
+          f"worlds/<drive>-s<seed>/ and runs/<drive>-s<seed>/<run>/")
+
+
 def cmd_check(args) -> None:
     from .reproduce import check
+    from .study import check_study
 
-    problems = check(args.runs, args.reference, args.rtol, args.atol, args.atol_ratio)
+    try:
+        is_study = "drive" in args.reference.read_text().split("\n", 1)[0].split(",")
+    except (OSError, UnicodeDecodeError):
+        is_study = False  # the check itself names the problem
+    compare = check_study if is_study else check
+    problems = compare(args.runs, args.reference, args.rtol, args.atol, args.atol_ratio)
     for line in problems:
         print(line)
     if problems:
@@ -220,8 +254,10 @@ class _progress:
             self.bar = tqdm(total=self.total, unit=f" {self.unit}", leave=False)
         return self
 
-    def __call__(self, n: int) -> None:
+    def __call__(self, n: int, total: int | None = None) -> None:
         if self.bar is not None:
+            if total is not None and self.bar.total != total:
+                self.bar.total = total
             self.bar.update(n - self.bar.n)
 
     def __exit__(self, *exc):
@@ -286,8 +322,21 @@ def build_parser() -> argparse.ArgumentParser:
                      "(default: ./benchmarks/reference, run from the repository's root): a re-baseline")
     rep.set_defaults(func=cmd_reproduce)
 
-    chk = sub.add_parser("check", help="compare a runs.csv with reference results")
-    chk.add_argument("runs", type=Path)
+    stu = sub.add_parser("study", help="every method on many worlds (drive, seed), with confidence intervals")
+    stu.add_argument("--config", type=Path, help="TOML of the study (default: benchmarks/configs/study.toml)")
+    stu.add_argument("--quick", action="store_true", help="3 seeds on short drives (a few minutes)")
+    stu.add_argument("--seeds", type=int, help="worlds per drive (seeds 1 .. N)")
+    stu.add_argument("--drives", help="NAME[,NAME...] of the config's drives")
+    stu.add_argument("--methods", help="NAME[,NAME...]")
+    stu.add_argument("--k", help="K[,K...]: window sizes; every method at the first, the fusion BAs at all")
+    stu.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
+    stu.add_argument("--dask-scheduler", metavar="ADDRESS", help="send the runs to a Dask distributed cluster")
+    stu.add_argument("--data", type=Path, help="the real data for the drives along real trajectories")
+    stu.add_argument("--out", type=Path, required=True)
+    stu.set_defaults(func=cmd_study)
+
+    chk = sub.add_parser("check", help="compare a runs.csv (reproduce) or a summary.csv (study) with a reference")
+    chk.add_argument("runs", type=Path, help="a reproduce runs.csv or a study summary.csv")
     chk.add_argument("reference", type=Path)
     chk.add_argument("--rtol", type=float, default=0.25)
     chk.add_argument("--atol", type=float, default=0.75, help="m")

@@ -15,7 +15,6 @@ import json
 import logging
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import pandas as pd
 from fusion import InputError
 
 from .config import dataclass_from_dict, list_of, load_toml
+from .parallel import RunJob, run_jobs
 from .runner import FUSION_METHODS, RunSpec, atomic_write, versions
 
 log = logging.getLogger(__name__)
@@ -84,50 +84,12 @@ def plan(config: ReproduceConfig) -> list[RunSpec]:
     return specs
 
 
-def _run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
-    """A worker: one run, in its own process or on a Dask worker; returns its summary."""
-    from fusion.sequence.scenario import read_scenario
-
-    from .program import single_threaded_blas
-    from .runner import run
-
-    single_threaded_blas()
-    summary, _ = run(RunSpec(**spec_dict), read_scenario(scenario_dir), Path(out_dir))
-    return summary
-
-
 def run_all(specs: list[RunSpec], scenario_dir: Path, out: Path, jobs: int, dask_scheduler: str | None,
             report=print) -> dict[str, dict]:
     """Every run not yet complete, in parallel; returns the summaries of all runs by name."""
-    runs = out / "runs"
-    todo = [s for s in specs if not (runs / s.name / "summary.json").exists()]
-    done = {s.name: json.loads((runs / s.name / "summary.json").read_text()) for s in specs if s not in todo}
-    if done:
-        report(f"{len(done)} run(s) already complete in {runs}/, {len(todo)} to go")
-    t0 = time.perf_counter()
-    args = [(asdict(s), str(scenario_dir), str(runs / s.name)) for s in todo]
-    if dask_scheduler:
-        from dask.distributed import Client, as_completed as dask_completed
-
-        with Client(dask_scheduler) as client:
-            futures = {client.submit(_run_one, *a, pure=False, key=f"gpsfusion-{a[0]['method']}-{Path(a[2]).name}"): s
-                       for a, s in zip(args, todo)}
-            for n, future in enumerate(dask_completed(futures), 1):
-                spec = futures[future]
-                done[spec.name] = future.result()
-                report(f"[{n}/{len(todo)}] {spec.name} done ({time.perf_counter() - t0:.0f} s)")
-    elif jobs <= 1:
-        for n, (a, spec) in enumerate(zip(args, todo), 1):
-            done[spec.name] = _run_one(*a)
-            report(f"[{n}/{len(todo)}] {spec.name} done ({time.perf_counter() - t0:.0f} s)")
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(_run_one, *a): spec for a, spec in zip(args, todo)}
-            for n, future in enumerate(as_completed(futures), 1):
-                spec = futures[future]
-                done[spec.name] = future.result()
-                report(f"[{n}/{len(todo)}] {spec.name} done ({time.perf_counter() - t0:.0f} s)")
-    return done
+    runs = [RunJob(s, scenario_dir, out / "runs" / s.name) for s in specs]
+    summaries = run_jobs(runs, jobs, dask_scheduler, report)
+    return {r.spec.name: summaries[r.out_dir] for r in runs}
 
 
 # --- tables ------------------------------------------------------------------------------------------

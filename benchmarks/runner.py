@@ -7,7 +7,10 @@
                          fusion BA (px), alpha, accepted, iterations, time spent and its stages (s),
                          final location error against GPS and ground truth (m)
     OUT/summary.json     location errors (mean, std, max: the paper's m, sigma, infinity), time per
-                         keyframe (median, mean), keyframes, failures, statuses, parameters
+                         keyframe (median, mean), keyframes, failures, statuses, parameters, the hash
+                         of the measurements read
+    OUT/map.npz          the final map (camera poses R, t; track, point; inlier obs_keyframe, obs_track),
+                         for the image error of the final poses and points (methods with points)
 
 Every file is written to a temporary name and renamed: an interrupted run leaves no half file, and a
 run is complete exactly when its summary.json exists.
@@ -29,6 +32,7 @@ import numpy as np
 from fusion import STRATEGIES, InputError, make_strategy
 from fusion.sequence import Estimator, FusionPipeline, GPSOnly, PipelineConfig, Scenario, SequenceResult, run_sequence
 from fusion.sequence.run import STAGES
+from fusion.sequence.scenario import save_npz
 from fusion.sequence.trajectory import Trajectory, write_tum
 
 from . import program
@@ -37,7 +41,8 @@ from .gps_model import BASELINE_GPS_SIGMA
 log = logging.getLogger(__name__)
 
 FUSION_METHODS = tuple(STRATEGIES)  # uba, iba, eba
-METHODS = ("sfm", "gps", *FUSION_METHODS, "isam2", "ekf")
+BASELINES = ("isam2", "isam2-window", "ekf")  # told a GPS sigma (RunSpec.gps_sigma_scale)
+METHODS = ("sfm", "gps", *FUSION_METHODS, *BASELINES)
 
 
 @dataclass(frozen=True)
@@ -50,15 +55,17 @@ class RunSpec:
     seed: int = 0
     registration_distance: float = PipelineConfig.registration_distance  # m of GPS between t0 and t1
     refit_distance: float = PipelineConfig.refit_distance  # m of GPS when the registration is refit (0: never)
+    gps_sigma_scale: float = 1.0  # the baselines' GPS sigma: the GPS model's stationary error times this
 
     @property
     def name(self) -> str:
-        """e.g. eba_k40; a non-default weight, registration or refit distance is appended."""
+        """e.g. eba_k40; a non-default weight, registration or refit distance, GPS sigma is appended."""
         weight = "" if self.weight_scale == 1.0 else f"_w{self.weight_scale:g}"
         registration = "" if self.registration_distance == PipelineConfig.registration_distance \
             else f"_r{self.registration_distance:g}"
         refit = "" if self.refit_distance == PipelineConfig.refit_distance else f"_rf{self.refit_distance:g}"
-        return f"{self.method}_k{self.k}{weight}{registration}{refit}"
+        sigma = "" if self.gps_sigma_scale == 1.0 else f"_s{self.gps_sigma_scale:g}"
+        return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}"
 
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
@@ -71,14 +78,19 @@ def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
         return GPSOnly()
     if spec.method in FUSION_METHODS:
         return FusionPipeline(calibration, make_strategy(spec.method, spec.weight_scale), config, seed=spec.seed)
+    sigma = BASELINE_GPS_SIGMA * spec.gps_sigma_scale
     if spec.method == "isam2":
         from baselines.isam2 import ISAM2Estimator
 
-        return ISAM2Estimator(calibration, BASELINE_GPS_SIGMA, config, seed=spec.seed)
+        return ISAM2Estimator(calibration, sigma, config, seed=spec.seed)
+    if spec.method == "isam2-window":
+        from baselines.isam2 import FixedLagEstimator
+
+        return FixedLagEstimator(calibration, sigma, config, seed=spec.seed)
     if spec.method == "ekf":
         from baselines.ekf import EKFEstimator
 
-        return EKFEstimator(calibration, BASELINE_GPS_SIGMA, config, seed=spec.seed)
+        return EKFEstimator(calibration, sigma, config, seed=spec.seed)
     raise InputError(f"unknown method {spec.method!r}; choose one of {', '.join(METHODS)}")
 
 
@@ -119,14 +131,32 @@ def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Pa
         "stage_median_s": {s: float(rows[f"{s}_s"].median()) for s in STAGES},
         "wall_s": result.wall_s, "keyframes": int(len(rows)), "failures": result.failures,
         "statuses": result.statuses(), "pose_predicted": int(rows["pose_predicted"].sum()),
-        "registrations": result.registrations,
+        "registrations": result.registrations, "measurements_hash": measurements_hash(scenario),
         **result.gps.info(), **result.extra, "versions": versions(),
     }
+    if result.map is not None:
+        m = result.map
+        save_npz(out / "map.npz", R=m.R, t=m.t, track=m.track, point=m.point, obs_keyframe=m.obs_keyframe,
+                 obs_track=m.obs_track)  # (written atomically too)
     atomic_write(out / "trajectory.tum", lambda p: write_tum(p, result.trajectory))
     atomic_write(out / "trajectory.kitti", lambda p: write_kitti(p, result.trajectory))
     atomic_write(out / "keyframes.csv", lambda p: rows.to_csv(p, index=False, float_format="%.6f"))
     atomic_write(out / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"))
     return summary
+
+
+def measurements_hash(scenario: Scenario) -> str:
+    """What a method reads of a scenario (keyframe times, observations, GPS fixes, calibration), hashed:
+    two runs with one hash read identical measurements."""
+    import hashlib
+
+    m, digest = scenario.measurements, hashlib.sha256()
+    for array in (m.keyframe_time, m.obs_keyframe, m.obs_track, m.obs_uv, scenario.gps_t, scenario.gps_lat,
+                  scenario.gps_lon, scenario.gps_alt):
+        digest.update(np.ascontiguousarray(array).tobytes())
+    c = scenario.calibration
+    digest.update(np.array([c.fx, c.fy, c.cx, c.cy, c.skew]).tobytes())
+    return digest.hexdigest()[:16]
 
 
 def write_kitti(path: Path, trajectory: Trajectory) -> None:

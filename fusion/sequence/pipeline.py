@@ -27,7 +27,7 @@ from ..solver.lm import bundle_adjust
 from ..solver.problem import FusionProblem
 from ..solver.strategies import Strategy
 from .registration import RegistrationError, Similarity, fit_heading_scale, register
-from .sfm import IncrementalSfM, SfMConfig, SfMFailure
+from .sfm import IncrementalSfM, SfMConfig, SfMFailure, SfMMap
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +99,10 @@ class Estimator(Protocol):
     @property
     def registrations(self) -> list[dict]:
         """The registrations in the GPS frame so far, and their refits (for summary.json)."""
+        ...
+
+    def final_map(self) -> SfMMap | None:
+        """The map at the end (poses, points, inlier observations), None for a method without points."""
         ...
 
 
@@ -190,6 +194,9 @@ class FusionPipeline:
     @property
     def registrations(self) -> list[dict]:
         return list(self._registrations)
+
+    def final_map(self) -> SfMMap:
+        return self.sfm.final_map()
 
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t_start = time.perf_counter()
@@ -400,3 +407,6 @@ class GPSOnly:
     @property
     def registrations(self) -> list[dict]:
         return []  # the GPS is its own frame
+
+    def final_map(self) -> None:
+        return None

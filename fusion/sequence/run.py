@@ -23,6 +23,7 @@ from ..errors import InputError
 from .geodesy import clean_fixes, interpolate_positions
 from .pipeline import Estimator, Keyframe, KeyframeReport, KeyframeStatus
 from .scenario import Scenario
+from .sfm import SfMMap
 from .trajectory import R_BODY_CAMERA, Trajectory, from_positions
 
 log = logging.getLogger(__name__)
@@ -85,6 +86,7 @@ class SequenceResult:
     reports: list[KeyframeReport]
     registrations: list[dict]
     wall_s: float
+    map: SfMMap | None = None  # the final map (poses, points, inlier observations), None without points
     extra: dict = field(default_factory=dict)  # method-specific figures (e.g. a smoother's update times)
 
     def table(self) -> pd.DataFrame:
@@ -139,4 +141,4 @@ def run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[i
     if hasattr(estimator, "update_seconds"):  # a smoother's time per update (optional)
         extra["update_seconds"] = list(estimator.update_seconds)
     return SequenceResult(estimator.name, Trajectory(times, positions, body), rotations, gps, reports,
-                          estimator.registrations, wall, extra)
+                          estimator.registrations, wall, estimator.final_map(), extra)

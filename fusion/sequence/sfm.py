@@ -92,6 +92,19 @@ class MapWindow:
         return row
 
 
+@dataclass(frozen=True)
+class SfMMap:
+    """A map at the end of a sequence: every keyframe's camera-to-world pose, the 3D point of every
+    reconstructed track and the inlier observations (keyframe, track) of those points."""
+
+    R: np.ndarray  # (n, 3, 3)
+    t: np.ndarray  # (n, 3)
+    track: np.ndarray  # (m,) track ids
+    point: np.ndarray  # (m, 3)
+    obs_keyframe: np.ndarray  # (o,)
+    obs_track: np.ndarray  # (o,)
+
+
 class SfMFailure(RuntimeError):
     """A keyframe could not be added (too few points for its pose, or no initialisation)."""
 
@@ -156,6 +169,25 @@ class IncrementalSfM:
     def centres(self) -> np.ndarray:
         return self.t.copy()
 
+    def final_map(self, points_kept: set[int] | None = None) -> SfMMap:
+        """The map as it stands (alive points, or those of ``points_kept``; their inlier observations)."""
+        tracks = np.array(sorted(self.track_point), np.int64)
+        points = np.array([self.track_point[int(t)] for t in tracks], np.int64)
+        alive = self.alive.copy()
+        if points_kept is not None:
+            alive &= np.isin(np.arange(len(alive)), np.fromiter(points_kept, int, len(points_kept)))
+        alive = alive[points] if len(points) else np.zeros(0, bool)
+        keyframes, obs_tracks = [], []
+        kept = np.zeros(len(self.points), bool)
+        kept[points[alive]] = True
+        for k, o in enumerate(self.obs):
+            sel = o.inlier & (o.point >= 0)
+            sel[sel] = kept[o.point[sel]]
+            keyframes.append(np.full(int(sel.sum()), k))
+            obs_tracks.append(o.tracks[sel])
+        return SfMMap(self.R.copy(), self.t.copy(), tracks[alive], self.points[points[alive]].reshape(-1, 3),
+                      np.concatenate(keyframes + [np.zeros(0, int)]), np.concatenate(obs_tracks + [np.zeros(0, int)]))
+
     # --- the map's state is changed through these (the pipeline and the baselines use them) --------
     def set_pose(self, k: int, R: np.ndarray, t: np.ndarray) -> None:
         """Keyframe k's camera-to-world pose, estimated elsewhere (a fusion, a smoother)."""
@@ -168,6 +200,9 @@ class IncrementalSfM:
 
     def set_point(self, p: int, xyz: np.ndarray) -> None:
         self.points[p] = xyz
+
+    def set_points(self, index: np.ndarray, xyz: np.ndarray) -> None:
+        self.points[index] = xyz
 
     def apply_similarity(self, similarity: Similarity, first_keyframe: int, first_point: int) -> None:
         """Map keyframes from ``first_keyframe`` and points from ``first_point`` on (one map of the

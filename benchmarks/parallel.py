@@ -1,0 +1,97 @@
+"""Many independent tasks (runs, simulated worlds) on the cores of this machine or on a Dask cluster.
+
+A task is a top-level function and its arguments (both picklable). ``execute`` runs them serially
+(``jobs=1``), in a process pool, or on the Dask scheduler at ``dask_scheduler``, and calls
+``on_done(label, result)`` as each one finishes, in the order they finish. Resuming is the caller's:
+a task whose output exists is simply not given again.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from .runner import RunSpec
+
+
+@dataclass(frozen=True)
+class Task:
+    function: Callable[..., Any]
+    args: tuple
+    label: str
+
+
+def execute(tasks: Sequence[Task], jobs: int, dask_scheduler: str | None,
+            on_done: Callable[[str, Any], None]) -> None:
+    if not tasks:
+        return
+    if dask_scheduler:
+        from dask.distributed import Client, as_completed as dask_completed
+
+        with Client(dask_scheduler) as client:
+            futures = {client.submit(t.function, *t.args, pure=False, key=f"gpsfusion-{t.label}"): t for t in tasks}
+            for future in dask_completed(futures):
+                on_done(futures[future].label, future.result())
+    elif jobs <= 1:
+        for t in tasks:
+            on_done(t.label, t.function(*t.args))
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(t.function, *t.args): t for t in tasks}
+            for future in as_completed(futures):
+                on_done(futures[future].label, future.result())
+
+
+def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
+    """A worker: one run, in its own process or on a Dask worker; returns its summary."""
+    from fusion.sequence.scenario import read_scenario
+
+    from .program import single_threaded_blas
+    from .runner import run
+
+    single_threaded_blas()
+    summary, _ = run(RunSpec(**spec_dict), read_scenario(scenario_dir), Path(out_dir))
+    return summary
+
+
+@dataclass(frozen=True)
+class RunJob:
+    """A run of ``spec`` on the scenario in ``scenario_dir``, written to ``out_dir``."""
+
+    spec: RunSpec
+    scenario_dir: Path
+    out_dir: Path
+
+    @property
+    def summary_path(self) -> Path:
+        return self.out_dir / "summary.json"
+
+    def task(self, label: str) -> Task:
+        return Task(run_one, (asdict(self.spec), str(self.scenario_dir), str(self.out_dir)), label)
+
+
+def run_jobs(runs: Sequence[RunJob], jobs: int, dask_scheduler: str | None,
+             report: Callable[[str], None] = print, progress: Callable[[int], None] | None = None,
+             label: Callable[[RunJob], str] = lambda r: r.spec.name) -> dict[Path, dict]:
+    """Every run not yet complete (no summary.json), in parallel; returns every run's summary by its
+    output directory. A finished run is never redone."""
+    todo = [r for r in runs if not r.summary_path.exists()]
+    done = {r.out_dir: json.loads(r.summary_path.read_text()) for r in runs if r not in todo}
+    if done:
+        report(f"{len(done)} run(s) already complete, {len(todo)} to go")
+    by_label = {label(r): r for r in todo}
+    t0 = time.perf_counter()
+
+    def finished(name: str, summary: dict) -> None:
+        done[by_label[name].out_dir] = summary
+        report(f"[{len(done)}/{len(runs)}] {name} done ({time.perf_counter() - t0:.0f} s)")
+        if progress is not None:
+            progress(len(done))
+
+    execute([r.task(name) for name, r in by_label.items()], jobs, dask_scheduler, finished)
+    return done

@@ -1,0 +1,143 @@
+"""report.md of a study: the tables, box plots per drive, the paired differences, every verdict with its
+CI. The README's claims about which method is better come from this report only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .runner import FUSION_METHODS, atomic_write
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        return "" if not np.isfinite(v) else f"{v:.3g}"
+    return str(v)
+
+
+def markdown_table(frame: pd.DataFrame) -> str:
+    cols = list(frame.columns)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in frame.itertuples(index=False)]
+    return "\n".join(lines)
+
+
+def verdict_line(paired: pd.DataFrame, drive: str, a: str, b: str, k: int) -> str:
+    row = paired[(paired.drive == drive) & (paired.method_a == a) & (paired.method_b == b) & (paired.k == k)]
+    if row.empty:
+        return f"- {a} vs {b} (k = {k}, {drive}): not run"
+    r = row.iloc[0]
+    return (f"- {a} vs {b} (k = {k}, {drive}, n = {r.n}): mean difference {r.mean_diff_m_gt:+.2f} m "
+            f"[95 % CI {r.ci_low:+.2f}, {r.ci_high:+.2f}], median {r.median_diff_m_gt:+.2f} m, "
+            f"Wilcoxon p = {r.p_wilcoxon:.3g}: **{r.verdict}**")
+
+
+def box_plots(path: Path, rows: pd.DataFrame, drives: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(drives), 1, figsize=(11, 3.2 * len(drives)), squeeze=False)
+    for ax, drive in zip(axes[:, 0], drives):
+        group = rows[(rows.drive == drive) & (rows.method != "sfm")]
+        labels, data = [], []
+        for (method, k), g in group.groupby(["method", "k"], sort=False):
+            labels.append(f"{method}\nk{k}")
+            data.append(g["m_gt"].to_numpy())
+        ax.boxplot(data, tick_labels=labels)
+        ax.set_ylabel("mean error vs ground truth (m)")
+        ax.set_title(f"{drive} (sfm left out: its drift is off the scale)")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def difference_plot(path: Path, paired: pd.DataFrame, drives: list[str], k: int) -> None:
+    """Each method minus the GPS, mean difference of m_gt with its 95 % CI, per drive."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(11, 4.5))
+    chosen = paired[(paired.method_b == "gps") & (paired.k == k) & (paired.method_a != "sfm")]
+    methods = list(dict.fromkeys(chosen.method_a))
+    width = 0.8 / max(len(drives), 1)
+    for i, drive in enumerate(drives):
+        d = chosen[chosen.drive == drive].set_index("method_a").reindex(methods)
+        x = np.arange(len(methods)) + (i - (len(drives) - 1) / 2) * width
+        err = np.vstack([d.mean_diff_m_gt - d.ci_low, d.ci_high - d.mean_diff_m_gt])
+        ax.errorbar(x, d.mean_diff_m_gt, yerr=err, fmt="o", capsize=3, label=drive)
+    ax.axhline(0.0, color="black", lw=0.8)
+    ax.set_xticks(np.arange(len(methods)), methods)
+    ax.set_ylabel("m_gt(method) - m_gt(gps), m")
+    ax.set_title(f"paired difference to the GPS, k = {k}: mean and 95 % bootstrap CI (below 0: more accurate)")
+    ax.legend(ncol=len(drives), fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame, paired: pd.DataFrame,
+                    sweep: pd.DataFrame | None, wall: float) -> list[str]:
+    drives = list(config.drives)
+    k1 = config.k[0]
+    box_plots(out / "boxplots.png", rows, drives)
+    difference_plot(out / "differences.png", paired, drives + ["all"], k1)
+    cols = ["method", "k", "n", "median_m_gt", "iqr_m_gt", "mean_m_gt", "ci_low_m_gt", "ci_high_m_gt",
+            "median_ratio", "ci_low_ratio", "ci_high_ratio", "failure_rate", "mean_m_gps", "mean_image_ratio"]
+    parts = [
+        "# Study: every method on many worlds", "",
+        f"{len(rows)} runs: drives {', '.join(drives)}; seeds 1-{config.seeds} per drive; "
+        f"methods {', '.join(config.methods)}; k = {', '.join(map(str, config.k))} "
+        f"(every method at k = {k1}, the fusion BAs and sfm at the others). Wall time {wall:.0f} s.", "",
+        "m_gt: mean location error against ground truth (m) of a run; ratio: m_gt over the GPS's m_gt in "
+        "the same world; CIs: 95 % bootstrap (BCa) of the mean over worlds; failure: a map reset or a "
+        "maximum error above 30 m (counted, never dropped); image ratio: the RMS reprojection error of the "
+        "final poses and points over the SfM's observations, over the SfM's (Table 2 for every method).", "",
+    ]
+    for drive in drives + ["all"]:
+        d = summary[summary.drive == drive][cols]
+        title = config.drive[drive].description if drive in config.drive else "pooled over every drive"
+        parts += [f"## {drive}: {title}", "", markdown_table(d), ""]
+    parts += ["![box plots](boxplots.png)", "", "![paired differences to the GPS](differences.png)", ""]
+    parts += ["## The paper's claims, with their CIs", "", f"IBA the most accurate at k = {k1} (Table 1):", ""]
+    for drive in drives + ["all"]:
+        parts += [verdict_line(paired, drive, "iba", "uba", k1), verdict_line(paired, drive, "iba", "eba", k1)]
+    if len(config.k) > 1:
+        k2 = config.k[1]
+        parts += ["", f"Only EBA still fuses at k = {k2} (Table 3): failure rates at k = {k2}, and EBA against "
+                  "the others:", ""]
+        fr = summary[(summary.k == k2) & summary.method.isin(FUSION_METHODS)]
+        parts += [markdown_table(fr[["drive", "method", "n", "failure_rate", "mean_m_gt", "ci_low_m_gt",
+                                     "ci_high_m_gt"]]), ""]
+        for drive in drives + ["all"]:
+            parts += [verdict_line(paired, drive, "eba", "uba", k2), verdict_line(paired, drive, "eba", "iba", k2)]
+    parts += ["", f"The fusion BAs are not more accurate than the GPS (k = {k1}):", ""]
+    for drive in drives + ["all"]:
+        parts += [verdict_line(paired, drive, m, "gps", k1) for m in FUSION_METHODS]
+    parts += ["", f"The baselines on the same windows and on the whole sequence (k = {k1}):", ""]
+    for drive in drives + ["all"]:
+        parts += [verdict_line(paired, drive, "eba", "isam2-window", k1),
+                  verdict_line(paired, drive, "iba", "isam2-window", k1),
+                  verdict_line(paired, drive, "isam2", "isam2-window", k1),
+                  verdict_line(paired, drive, "isam2-window", "gps", k1)]
+    flat = rows[rows.method == "isam2-window"]["update_flatness"].dropna()
+    if len(flat):
+        parts += ["", f"isam2-window update time, median of the last tenth of a drive over the second tenth: "
+                  f"median {flat.median():.2f}, max {flat.max():.2f} over {len(flat)} runs.", ""]
+    if sweep is not None:
+        parts += ["## The weight question: the baselines' GPS sigma", "",
+                  "EBA takes no weight; iSAM2, the fixed-lag window and the EKF take a GPS sigma that a user "
+                  "never knows exactly. Their sigma times 0.5 ... 4 of the GPS model's stationary error, over "
+                  f"the worlds of {', '.join(config.sweep_drives)} (seeds 1-{config.sweep_seeds}):", "",
+                  markdown_table(sweep), ""]
+    parts += ["## Every pair", "", "paired.csv holds every ordered pair of methods, per drive and pooled.", ""]
+    text = "\n".join(parts) + "\n"
+    atomic_write(out / "report.md", lambda p: p.write_text(text))
+    return ["report.md", "boxplots.png", "differences.png"]

@@ -1,0 +1,166 @@
+"""The study: its statistics on numbers with a known answer, resuming, identical measurements across
+methods, bad input, and the fixed-lag baseline's bounded window."""
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks.cli import main
+from benchmarks.study import (StudyConfig, bootstrap_mean_ci, load_study_config, paired_statistics, study)
+
+
+def test_a_constant_shift_is_better_and_identical_numbers_are_no_difference():
+    rng = np.random.default_rng(0)
+    b = rng.uniform(3.0, 6.0, 10)
+    better = paired_statistics(b - 0.5 + rng.normal(0.0, 0.05, 10) - b, seed=1)
+    assert better["verdict"] == "better" and better["ci_high"] < 0 and better["p_wilcoxon"] < 0.01
+    worse = paired_statistics(np.full(10, 0.3) + rng.normal(0.0, 0.01, 10), seed=1)
+    assert worse["verdict"] == "worse" and worse["ci_low"] > 0
+    same = paired_statistics(np.zeros(10), seed=1)
+    assert same["verdict"] == "no difference" and same["p_wilcoxon"] == 1.0
+    assert same["ci_low"] == same["ci_high"] == 0.0
+
+
+def test_the_bootstrap_ci_covers_the_median_of_a_known_distribution():
+    """95 % CIs of the mean of N(5, 1) samples (mean = median = 5) cover 5 about 95 % of the time."""
+    covered = 0
+    for i in range(40):
+        sample = np.random.default_rng(100 + i).normal(5.0, 1.0, 30)
+        low, high = bootstrap_mean_ci(sample, seed=i, resamples=1999)
+        covered += low <= 5.0 <= high
+    assert covered >= 34  # binomial(40, 0.95): at least 34 with probability > 0.99
+
+
+def test_the_bootstrap_is_seeded():
+    sample = np.random.default_rng(3).normal(0.0, 1.0, 12)
+    assert bootstrap_mean_ci(sample, seed=7) == bootstrap_mean_ci(sample, seed=7)
+
+
+TINY_STUDY = """
+seeds = 2
+drives = ["tiny"]
+methods = ["sfm", "gps", "eba", "isam2-window"]
+k = [20, 15]
+sigma_sweep = []
+bootstrap_resamples = 999
+[drive.tiny]
+config = "{config}"
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("study")
+    drive = directory / "tiny.toml"
+    drive.write_text('route = [["straight", 90], ["turn", 90, 10], ["straight", 60]]\n[scene]\nvehicles = 2\n')
+    config_path = directory / "study.toml"
+    config_path.write_text(TINY_STUDY.format(config=drive))
+    out = directory / "out"
+    lines = []
+    config = load_study_config(config_path, False, None, None, None, None)
+    written = study(out, config, jobs=2, dask_scheduler=None, report=lines.append)
+    return config, out, written, lines
+
+
+@pytest.mark.slow
+def test_the_study_writes_its_tables(tiny_study):
+    import pandas as pd
+
+    config, out, written, _ = tiny_study
+    assert {"study.csv", "summary.csv", "paired.csv", "report.md"} <= set(written)
+    rows = pd.read_csv(out / "study.csv")
+    assert len(rows) == 2 * (4 + 2)  # 2 worlds x (4 methods at k = 20 + sfm and eba at k = 15)
+    for column in ("drive", "seed", "method", "k", "m_gps", "sigma_gps", "max_gps", "m_gt", "sigma_gt", "max_gt",
+                   "gt_ratio_to_gps", "image_ratio", "failures", "map_resets", "wall_s", "measurements_hash"):
+        assert column in rows.columns
+    assert (rows[rows.method == "gps"]["gt_ratio_to_gps"] == 1.0).all()
+    eba = rows[rows.method == "eba"]["image_ratio"]
+    assert eba.notna().all() and (eba > 0.9).all() and (eba < 1.5).all()
+    summary = pd.read_csv(out / "summary.csv")
+    assert set(summary.drive) == {"tiny", "all"}
+    paired = pd.read_csv(out / "paired.csv")
+    assert set(paired.verdict) <= {"better", "worse", "no difference"}
+    assert (out / "worlds" / "tiny-s1" / "scenario.json").exists()
+    assert (out / "runs" / "tiny-s2" / "eba_k15" / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_every_method_of_a_world_reads_the_same_measurements(tiny_study):
+    import pandas as pd
+
+    rows = pd.read_csv(tiny_study[1] / "study.csv")
+    hashes = rows.groupby("seed")["measurements_hash"].nunique()
+    assert (hashes == 1).all()
+    assert rows.groupby("seed")["measurements_hash"].first().nunique() == 2  # two worlds, two drawings
+
+
+@pytest.mark.slow
+def test_resuming_redoes_nothing_and_an_interruption_loses_nothing(tiny_study):
+    config, out, _, _ = tiny_study
+    summaries = sorted((out / "runs").rglob("summary.json"))
+    stamps = {p: p.stat().st_mtime_ns for p in summaries}
+    lines = []
+    study(out, config, jobs=1, dask_scheduler=None, report=lines.append)
+    assert any(f"{len(summaries)} run(s) already complete, 0 to go" in line for line in lines)
+    assert all(p.stat().st_mtime_ns == stamps[p] for p in summaries)
+    victim = out / "runs" / "tiny-s1" / "eba_k20" / "summary.json"  # as if interrupted before its end
+    before = json.loads(victim.read_text())
+    victim.unlink()
+    lines = []
+    study(out, config, jobs=1, dask_scheduler=None, report=lines.append)
+    assert any("1 to go" in line for line in lines)
+    assert json.loads(victim.read_text())["location_error_gt_m"] == before["location_error_gt_m"]
+    assert all(p.stat().st_mtime_ns == stamps[p] for p in summaries if p != victim)
+    assert not list(out.rglob("*.tmp*"))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--drives", "moon"], "unknown drive"),
+    (["--methods", "sqp"], "unknown method"),
+    (["--seeds", "0"], "--seeds must be at least 1"),
+    (["--k", "forty"], "--k"),
+    (["--config", "/nonexistent/study.toml"], "no such config file"),
+])
+def test_bad_study_options_are_one_line_errors(tmp_path, capsys, argv, message):
+    assert main(["study", *argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and "Traceback" not in err[0], err
+
+
+def test_an_unreadable_study_config(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"seeds = [\x00")
+    assert main(["study", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+
+
+def test_the_default_and_quick_studies():
+    full = load_study_config(None, False, None, None, None, None)
+    assert full.seeds >= 10 and len(full.drives) >= 4 and full.k[:2] == (40, 30)
+    assert {"sfm", "gps", "uba", "iba", "eba", "isam2", "isam2-window", "ekf"} <= set(full.methods)
+    assert {"paper", "quick", "kitti00", "kitti07"} <= set(full.drives)
+    quick = load_study_config(None, True, None, None, None, None)
+    assert quick.seeds == 3 and not quick.sigma_sweep and "paper" not in quick.drives
+    assert isinstance(quick, StudyConfig)
+
+
+@pytest.mark.slow
+def test_the_fixed_lag_window_stays_bounded_over_a_long_drive():
+    """600 keyframes: the window never holds more than k keyframes, and its size does not grow."""
+    from baselines.isam2 import FixedLagEstimator
+    from benchmarks.gps_model import BASELINE_GPS_SIGMA
+    from benchmarks.simulate import SimulationConfig, simulate
+    from fusion.sequence import PipelineConfig, run_sequence
+
+    route = [["straight", 300], ["turn", 90, 10], ["straight", 250], ["turn", 90, 10], ["straight", 300],
+             ["turn", -90, 10], ["straight", 250]]
+    scenario = simulate(SimulationConfig.from_dict({"route": route, "scene": {"vehicles": 2}}))
+    assert scenario.measurements.n_keyframes >= 600
+    estimator = FixedLagEstimator(scenario.calibration, BASELINE_GPS_SIGMA, PipelineConfig(k=10))
+    run_sequence(estimator, scenario)
+    poses = np.array([v[0] for v in estimator.variables])
+    points = np.array([v[1] for v in estimator.variables])
+    assert poses.max() <= 10 and poses[-1] == 10
+    third = len(points) // 3
+    assert points[-third:].max() <= 1.5 * points[third:2 * third].max()
