@@ -214,19 +214,27 @@ def _normal_equations(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, 
         _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, r, J)
         e += r[0] * r[0] + r[1] * r[1]
         c, p = cam_slot[cam[i]], pt_slot[pt[i]]
-        if c >= 0:
+        if c >= 0:  # U and V are symmetric: the upper triangle here, mirrored below (the same numbers)
             for a in range(6):
                 gc[c, a] += 2.0 * (J[0, a] * r[0] + J[1, a] * r[1])
-                for b in range(6):
+                for b in range(a, 6):
                     U[c, a, b] += 2.0 * (J[0, a] * J[0, b] + J[1, a] * J[1, b])
         if p >= 0:
             for a in range(3):
                 gp[p, a] += 2.0 * (J[0, 6 + a] * r[0] + J[1, 6 + a] * r[1])
-                for b in range(3):
+                for b in range(a, 3):
                     V[p, a, b] += 2.0 * (J[0, 6 + a] * J[0, 6 + b] + J[1, 6 + a] * J[1, 6 + b])
         if c >= 0 and p >= 0:
             k = w_block[i]
             for a in range(6):
                 for b in range(3):
                     W[k, a, b] += 2.0 * (J[0, a] * J[0, 6 + b] + J[1, a] * J[1, 6 + b])
+    for c in range(n_cams):
+        for a in range(6):
+            for b in range(a + 1, 6):
+                U[c, b, a] = U[c, a, b]
+    for p in range(n_points):
+        for a in range(3):
+            for b in range(a + 1, 3):
+                V[p, b, a] = V[p, a, b]
     return e, U, gc, V, gp, W

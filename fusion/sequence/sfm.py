@@ -219,12 +219,14 @@ class IncrementalSfM:
         pts = np.unique(np.concatenate([self.obs[k].point[(self.obs[k].point >= 0) & self.obs[k].inlier]
                                         for k in free] + [np.zeros(0, int)]))
         pts = pts[self.alive[pts]]
+        in_window = np.zeros(len(self.points), bool)
+        in_window[pts] = True
         cam_idx, pt_idx, uv = [], [], []
         used_fixed = []
         for k in np.union1d(free, observers):
             o = self.obs[k]
             sel = np.flatnonzero(o.inlier & (o.point >= 0))
-            sel = sel[np.isin(o.point[sel], pts)]
+            sel = sel[in_window[o.point[sel]]]
             if len(sel) == 0:
                 continue
             cam_idx.append(np.full(len(sel), k))
@@ -365,32 +367,32 @@ class IncrementalSfM:
         if len(new) == 0:
             return 0
         tracks = o.tracks[new]
-        # all earlier views of these tracks (consecutive keyframes, at most max_track_span back)
-        views: dict[int, list[tuple[int, int]]] = {int(tr): [] for tr in tracks}
+        # every earlier view (keyframe, index) of these tracks: consecutive posed keyframes, at most
+        # max_track_span back, newest first
+        view_n, view_k, view_p = [], [], []
         for k in range(j - 1, max(self.base - 1, j - cfg.max_track_span), -1):
             ok_ = self.obs[k]
             if not self.posed[k]:
                 break
-            pos = np.searchsorted(ok_.tracks, tracks)
-            pos = np.minimum(pos, len(ok_.tracks) - 1)
-            hit = ok_.tracks[pos] == tracks if len(ok_.tracks) else np.zeros(len(tracks), bool)
-            for tr, p, h in zip(tracks.tolist(), pos.tolist(), hit.tolist()):
-                if h:
-                    views[tr].append((k, p))
-        first_kf, first_idx, cur_idx, n_views = [], [], [], []
-        for tr, i in zip(tracks.tolist(), new.tolist()):
-            if views[tr]:
-                k, p = views[tr][-1]  # the earliest view: widest baseline
-                first_kf.append(k)
-                first_idx.append(p)
-                cur_idx.append(i)
-                n_views.append(len(views[tr]) + 1)
-        if not first_kf:
+            if len(ok_.tracks) == 0:
+                continue
+            pos = np.minimum(np.searchsorted(ok_.tracks, tracks), len(ok_.tracks) - 1)
+            hit = np.flatnonzero(ok_.tracks[pos] == tracks)
+            view_n.append(hit)
+            view_k.append(np.full(len(hit), k))
+            view_p.append(pos[hit])
+        if not view_n:
             return 0
-        first_kf = np.array(first_kf)
-        first_idx = np.array(first_idx)
-        cur_idx = np.array(cur_idx)
-        n_views = np.array(n_views)
+        view_n, view_k, view_p = np.concatenate(view_n), np.concatenate(view_k), np.concatenate(view_p)
+        n_views = np.bincount(view_n, minlength=len(tracks)) + 1
+        earliest = np.full(len(tracks), -1)
+        earliest[view_n] = np.arange(len(view_n))  # the last one written: the earliest view, widest baseline
+        candidate = np.flatnonzero(earliest >= 0)
+        if len(candidate) == 0:
+            return 0
+        first_kf, first_idx = view_k[earliest[candidate]], view_p[earliest[candidate]]
+        cur_idx = new[candidate]
+        n_views = n_views[candidate]
         uv_a = np.array([self.obs[k].uv[p] for k, p in zip(first_kf, first_idx)])
         uv_b = o.uv[cur_idx]
         X_ = self._triangulate_pairs(first_kf, uv_a, j, uv_b)
@@ -401,27 +403,28 @@ class IncrementalSfM:
         good = (angle >= np.where(n_views >= 3, 0.4, 1.0) * cfg.min_angle_deg) & np.all(np.isfinite(X_), axis=1)
         err, z = self._reprojection(np.full(len(X_), j), X_, uv_b)
         good &= (z > 0) & (err < cfg.inlier_threshold)
-        for n, (tr, i) in enumerate(zip(o.tracks[cur_idx].tolist(), cur_idx.tolist())):
-            if not good[n]:
-                continue
-            for k, p in views[int(tr)]:
-                e_k, z_k = self._reprojection(np.array([k]), X_[n : n + 1], self.obs[k].uv[p : p + 1])
-                if not (z_k[0] > 0 and e_k[0] < cfg.inlier_threshold):
-                    good[n] = False
-                    break
+        row = np.full(len(tracks), -1)  # track index -> candidate index
+        row[candidate] = np.arange(len(candidate))
+        check = good[row[view_n]]  # the earlier views of the points still good
+        vn, vk, vp = row[view_n][check], view_k[check], view_p[check]
+        if len(vn):
+            uv_v = np.array([self.obs[k].uv[p] for k, p in zip(vk, vp)])
+            e_v, z_v = self._reprojection(vk, X_[vn], uv_v)
+            good[vn[~((z_v > 0) & (e_v < cfg.inlier_threshold))]] = False
         idx = np.flatnonzero(good)
         if len(idx) == 0:
             return 0
         base = len(self.points)
         self.points = np.concatenate([self.points, X_[idx]])
         self.alive = np.concatenate([self.alive, np.ones(len(idx), bool)])
+        point_of = np.full(len(candidate), -1)
+        point_of[idx] = base + np.arange(len(idx))
         for n, i in enumerate(idx):
-            p = base + n
-            tr = int(o.tracks[cur_idx[i]])
-            self.track_point[tr] = p
-            o.point[cur_idx[i]] = p
-            for k, q in views[tr]:
-                self.obs[k].point[q] = p
+            self.track_point[int(o.tracks[cur_idx[i]])] = base + n
+        o.point[cur_idx[idx]] = point_of[idx]
+        accepted = point_of[row[view_n]] >= 0 if len(view_n) else np.zeros(0, bool)
+        for k, q, p in zip(view_k[accepted], view_p[accepted], point_of[row[view_n[accepted]]]):
+            self.obs[k].point[q] = p
         return len(idx)
 
     def _triangulate_pairs(self, kf_a: np.ndarray, uv_a: np.ndarray, j: int, uv_b: np.ndarray) -> np.ndarray:

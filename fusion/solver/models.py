@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 from factors.projection import ProjectionFactors
 
 from ..errors import InvalidProblemError
-from .normal import NormalEquations, Step
+from .normal import NormalEquations, PointBlocks, Step
 
 
 class ResidualModel(Protocol):
@@ -105,6 +105,9 @@ class ProjectionModel:
         self._w_block[coupled] = block
         self._W_indices = pairs % max(npt, 1)
         self._W_indptr = np.searchsorted(pairs // max(npt, 1), np.arange(nc + 1))
+        W_pattern = sp.bsr_matrix((np.zeros((len(pairs), 6, 3)), self._W_indices, self._W_indptr),
+                                  shape=(6 * nc, 3 * npt))
+        self._blocks = PointBlocks.of(W_pattern, npt)  # the same for every linearisation of this window
         self._U_index = np.nonzero(np.kron(np.eye(nc, dtype=bool), np.ones((6, 6), bool)))
 
     # --- state ----------------------------------------------------------------------------------
@@ -146,7 +149,7 @@ class ProjectionModel:
         U = np.zeros((6 * nc, 6 * nc))
         U[self._U_index] = U_blocks.ravel()  # a pose block only meets itself: U is block-diagonal
         W = sp.bsr_matrix((W_blocks, self._W_indices, self._W_indptr), shape=(6 * nc, 3 * npt))
-        return NormalEquations(U=U, W=W, V=V, g=Step(g_c.ravel(), g_p))
+        return NormalEquations(U=U, W=W, V=V, g=Step(g_c.ravel(), g_p), blocks=self._blocks)
 
     def retract(self, state: ProjectionState, step: Step) -> ProjectionState:
         d = step.reduced.reshape(-1, 6)

@@ -15,7 +15,6 @@ H = 2 J^T J and g = 2 J^T E as in the paper (Sec. 3), for e(x) = ||E(x)||^2.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import numba
 import numpy as np
@@ -70,6 +69,26 @@ class Step:
 
 
 @dataclass(frozen=True)
+class PointBlocks:
+    """The sparsity of W grouped by point: the first reduced row of each (H, 3) block, and the blocks
+    of every point (``by_point[point_ptr[p]:point_ptr[p + 1]]``, in increasing row order). Fixed for
+    a window: its model computes it once and every linearisation reuses it."""
+
+    H: int
+    block_row: np.ndarray
+    by_point: np.ndarray
+    point_ptr: np.ndarray
+
+    @classmethod
+    def of(cls, W: sp.bsr_matrix, n_points: int) -> "PointBlocks":
+        h = W.blocksize[0]
+        block_row = h * np.repeat(np.arange(len(W.indptr) - 1), np.diff(W.indptr))
+        by_point = np.argsort(W.indices, kind="stable")
+        point_ptr = np.searchsorted(W.indices[by_point], np.arange(n_points + 1))
+        return cls(h, block_row, by_point, point_ptr)
+
+
+@dataclass(frozen=True)
 class NormalEquations:
     """H = [[U, W], [W^T, V]] and g = (g_reduced, g_points)."""
 
@@ -77,20 +96,13 @@ class NormalEquations:
     W: sp.bsr_matrix  # (nr, 3 np), blocks of (h, 3): h reduced rows against one point
     V: np.ndarray  # (np, 3, 3)
     g: Step
+    blocks: PointBlocks | None = None  # W's structure, if the caller has it already
 
     def __post_init__(self) -> None:
         if not isinstance(self.W, sp.bsr_matrix) or self.W.blocksize[1] != 3:
             object.__setattr__(self, "W", sp.bsr_matrix(self.W, blocksize=(1, 3)))
-
-    @cached_property
-    def _structure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """First row of each W block, and the blocks grouped by point (order, pointers)."""
-        W = self.W
-        h = W.blocksize[0]
-        block_row = h * np.repeat(np.arange(len(W.indptr) - 1), np.diff(W.indptr))
-        by_point = np.argsort(W.indices, kind="stable")
-        point_ptr = np.searchsorted(W.indices[by_point], np.arange(self.V.shape[0] + 1))
-        return block_row, by_point, point_ptr
+        if self.blocks is None:
+            object.__setattr__(self, "blocks", PointBlocks.of(self.W, self.V.shape[0]))
 
     def diagonal(self) -> Step:
         """diag(H), the LM damping pattern of Sec. 3.1."""
@@ -119,111 +131,141 @@ class NormalEquations:
         Raises SingularSystemError if the damped system is not positive definite.
         """
         multi = rhs.reduced.ndim == 2
-        bc = rhs.reduced if multi else rhs.reduced[:, None]
-        bp = rhs.points if multi else rhs.points[:, :, None]
-        block_row, by_point, point_ptr = self._structure
-        W = self.W
-        S, r, V_inv, ok = _eliminate_points(
-            self.U, damping.reduced, W.data, block_row, by_point, point_ptr, self.V, damping.points,
-            np.ascontiguousarray(bc, float), np.ascontiguousarray(bp, float))
+        bc = np.ascontiguousarray(rhs.reduced if multi else rhs.reduced[:, None], float)
+        bp = np.ascontiguousarray(rhs.points if multi else rhs.points[:, :, None], float)
+        b = self.blocks
+        eliminate, back_substitute = KERNELS[b.H]
+        S, r, V_inv, ok = eliminate(self.U, damping.reduced, self.W.data, b.block_row, b.by_point, b.point_ptr,
+                                    self.V, damping.points, bc, bp)
         if not ok:
             raise SingularSystemError("a point block of the damped hessian is singular")
-        active = np.ones(len(S), bool)
-        if frozen is not None:
+        xc = np.zeros_like(bc)
+        if frozen is None:
+            xc[:] = _cholesky_solve(S, r)
+        elif len(frozen) < len(S):
+            active = np.ones(len(S), bool)
             active[frozen] = False
-        xc = np.zeros_like(bc, dtype=float)
-        if active.any():
-            try:
-                factor = scipy.linalg.cho_factor(S[np.ix_(active, active)], check_finite=False)
-            except np.linalg.LinAlgError as exc:
-                raise SingularSystemError("the reduced camera system is not positive definite") from exc
-            xc[active] = scipy.linalg.cho_solve(factor, r[active], check_finite=False)
-        if not np.all(np.isfinite(xc)):
-            raise SingularSystemError("the reduced camera system is numerically singular")
-        xp = _back_substitute(W.data, block_row, by_point, point_ptr, V_inv, np.ascontiguousarray(bp, float), xc)
+            xc[active] = _cholesky_solve(S[np.ix_(active, active)], r[active])
+        xp = back_substitute(self.W.data, b.block_row, b.by_point, b.point_ptr, V_inv, bp, xc)
         return Step(xc, xp) if multi else Step(xc[:, 0], xp[:, :, 0])
+
+
+def _cholesky_solve(S: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """S x = r by LAPACK's Cholesky (potrf / potrs on S's upper triangle, the only one filled)."""
+    factor, info = scipy.linalg.lapack.dpotrf(S, lower=0, clean=0, overwrite_a=1)
+    if info != 0:
+        raise SingularSystemError("the reduced camera system is not positive definite")
+    x, info = scipy.linalg.lapack.dpotrs(factor, r, lower=0)
+    if info != 0 or not np.all(np.isfinite(x)):
+        raise SingularSystemError("the reduced camera system is numerically singular")
+    return x
 
 
 # --------------------------------------------------------------------------------------------------
 # Compiled kernels: per point p with blocks a, b (rows ra, rb) of W,
 #   S = U + D - sum_p sum_{a,b} W_a V_p^-1 W_b^T,   r = b_c - sum_p sum_a W_a V_p^-1 b_p,
 #   x_p = V_p^-1 (b_p - sum_a W_a^T x_c[ra]).
-# A sparse-matrix formulation (scipy BSR products) costs ~15 ms at k = 40; these loops ~2 ms.
+# One pass per point, its Y_a = W_a V_p^-1 kept in a small buffer; S's upper triangle only (LAPACK's
+# Cholesky reads no other). A scipy BSR formulation costs ~15 ms at k = 40 (docs/facts.md).
 
-@numba.njit(cache=True)
-def _eliminate_points(U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
-    h = Wd.shape[1]
-    k = bc.shape[1]
-    npt = V.shape[0]
-    S = U.copy()
-    for i in range(S.shape[0]):
-        S[i, i] += d_red[i]
-    r = bc.copy()
-    V_inv = np.empty((npt, 3, 3))
-    Y = np.empty((Wd.shape[0], h, 3))
-    A = np.empty((3, 3))
-    for p in range(npt):
-        for i in range(3):
-            for j in range(3):
-                A[i, j] = V[p, i, j]
-            A[i, i] += d_pts[p, i]
-        # inverse by the adjugate (3x3)
-        c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
-        c01 = A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]
-        c02 = A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]
-        det = A[0, 0] * c00 + A[1, 0] * c01 + A[2, 0] * c02
-        scale = np.abs(A).max()
-        if not abs(det) > 1e-14 * scale**3:
-            return S, r, V_inv, False
-        Vi = V_inv[p]
-        Vi[0, 0], Vi[0, 1], Vi[0, 2] = c00 / det, c01 / det, c02 / det
-        Vi[1, 0] = (A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]) / det
-        Vi[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) / det
-        Vi[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) / det
-        Vi[2, 0] = (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]) / det
-        Vi[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) / det
-        Vi[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) / det
-        lo, hi = point_ptr[p], point_ptr[p + 1]
-        for q in range(lo, hi):
-            a = by_point[q]
-            ra = block_row[a]
-            for i in range(h):
-                for j in range(3):
-                    Y[a, i, j] = Wd[a, i, 0] * Vi[0, j] + Wd[a, i, 1] * Vi[1, j] + Wd[a, i, 2] * Vi[2, j]
-                for c in range(k):
-                    r[ra + i, c] -= Y[a, i, 0] * bp[p, 0, c] + Y[a, i, 1] * bp[p, 1, c] + Y[a, i, 2] * bp[p, 2, c]
-        for qa in range(lo, hi):  # S is symmetric: each pair of blocks once
-            a = by_point[qa]
-            ra = block_row[a]
-            for qb in range(qa, hi):
-                b = by_point[qb]
-                rb = block_row[b]
-                for i in range(h):
-                    y0, y1, y2 = Y[a, i, 0], Y[a, i, 1], Y[a, i, 2]
-                    for j in range(h):
-                        v = y0 * Wd[b, j, 0] + y1 * Wd[b, j, 1] + y2 * Wd[b, j, 2]
-                        S[ra + i, rb + j] -= v
-                        if qb != qa:
-                            S[rb + j, ra + i] -= v
-    return S, r, V_inv, True
+@numba.njit(cache=True, inline="always")
+def _inverse3(V, d, out) -> bool:
+    """out = (V + diag(d))^-1 by the adjugate; False if numerically singular."""
+    a00, a01, a02 = V[0, 0] + d[0], V[0, 1], V[0, 2]
+    a10, a11, a12 = V[1, 0], V[1, 1] + d[1], V[1, 2]
+    a20, a21, a22 = V[2, 0], V[2, 1], V[2, 2] + d[2]
+    c00 = a11 * a22 - a12 * a21
+    c01 = a02 * a21 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a10 * c01 + a20 * c02
+    scale = max(abs(a00), abs(a01), abs(a02), abs(a10), abs(a11), abs(a12), abs(a20), abs(a21), abs(a22))
+    if not abs(det) > 1e-14 * scale**3:
+        return False
+    out[0, 0], out[0, 1], out[0, 2] = c00 / det, c01 / det, c02 / det
+    out[1, 0] = (a12 * a20 - a10 * a22) / det
+    out[1, 1] = (a00 * a22 - a02 * a20) / det
+    out[1, 2] = (a02 * a10 - a00 * a12) / det
+    out[2, 0] = (a10 * a21 - a11 * a20) / det
+    out[2, 1] = (a01 * a20 - a00 * a21) / det
+    out[2, 2] = (a00 * a11 - a01 * a10) / det
+    return True
 
 
-@numba.njit(cache=True)
-def _back_substitute(Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
-    h = Wd.shape[1]
-    npt, _, k = bp.shape
-    xp = np.empty((npt, 3, k))
-    t = np.empty((3, k))
-    for p in range(npt):
-        t[:, :] = bp[p]
-        for q in range(point_ptr[p], point_ptr[p + 1]):
-            a = by_point[q]
-            ra = block_row[a]
-            for i in range(h):
-                for j in range(3):
+def _kernels(H: int):
+    """The elimination and back substitution for blocks of H reduced rows (6: a pose of the compiled
+    path; 1: GTSAM's scalar rows on the generic path): H known to the compiler, so the block loops
+    are unrolled (~25 % faster than one kernel for every H)."""
+
+    @numba.njit(cache=True)
+    def eliminate(U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+        k = bc.shape[1]
+        npt = V.shape[0]
+        S = U.copy()
+        for i in range(S.shape[0]):
+            S[i, i] += d_red[i]
+        r = bc.copy()
+        V_inv = np.empty((npt, 3, 3))
+        views = 1
+        for p in range(npt):
+            views = max(views, point_ptr[p + 1] - point_ptr[p])
+        Y = np.empty((views, H, 3))
+        for p in range(npt):
+            Vi = V_inv[p]
+            if not _inverse3(V[p], d_pts[p], Vi):
+                return S, r, V_inv, False
+            lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
+            for q in range(n):
+                a = by_point[lo + q]
+                ra = block_row[a]
+                for i in range(H):
+                    w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
+                    y0 = w0 * Vi[0, 0] + w1 * Vi[1, 0] + w2 * Vi[2, 0]
+                    y1 = w0 * Vi[0, 1] + w1 * Vi[1, 1] + w2 * Vi[2, 1]
+                    y2 = w0 * Vi[0, 2] + w1 * Vi[1, 2] + w2 * Vi[2, 2]
+                    Y[q, i, 0], Y[q, i, 1], Y[q, i, 2] = y0, y1, y2
                     for c in range(k):
-                        t[j, c] -= Wd[a, i, j] * xc[ra + i, c]
-        for j in range(3):
-            for c in range(k):
-                xp[p, j, c] = V_inv[p, j, 0] * t[0, c] + V_inv[p, j, 1] * t[1, c] + V_inv[p, j, 2] * t[2, c]
-    return xp
+                        r[ra + i, c] -= y0 * bp[p, 0, c] + y1 * bp[p, 1, c] + y2 * bp[p, 2, c]
+            for qa in range(n):  # blocks come in increasing row order: each pair once, above the diagonal
+                a = by_point[lo + qa]
+                ra = block_row[a]
+                for i in range(H):
+                    y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
+                    for j in range(i, H):
+                        S[ra + i, ra + j] -= y0 * Wd[a, j, 0] + y1 * Wd[a, j, 1] + y2 * Wd[a, j, 2]
+                for qb in range(qa + 1, n):
+                    b = by_point[lo + qb]
+                    rb = block_row[b]
+                    for i in range(H):
+                        y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
+                        for j in range(H):
+                            S[ra + i, rb + j] -= y0 * Wd[b, j, 0] + y1 * Wd[b, j, 1] + y2 * Wd[b, j, 2]
+        return S, r, V_inv, True
+
+    @numba.njit(cache=True)
+    def back_substitute(Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
+        npt, _, k = bp.shape
+        xp = np.empty((npt, 3, k))
+        t = np.empty((3, k))
+        for p in range(npt):
+            for j in range(3):
+                for c in range(k):
+                    t[j, c] = bp[p, j, c]
+            for q in range(point_ptr[p], point_ptr[p + 1]):
+                a = by_point[q]
+                ra = block_row[a]
+                for i in range(H):
+                    w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
+                    for c in range(k):
+                        x = xc[ra + i, c]
+                        t[0, c] -= w0 * x
+                        t[1, c] -= w1 * x
+                        t[2, c] -= w2 * x
+            for j in range(3):
+                for c in range(k):
+                    xp[p, j, c] = V_inv[p, j, 0] * t[0, c] + V_inv[p, j, 1] * t[1, c] + V_inv[p, j, 2] * t[2, c]
+        return xp
+
+    return eliminate, back_substitute
+
+
+KERNELS = {1: _kernels(1), 6: _kernels(6)}
