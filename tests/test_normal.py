@@ -96,3 +96,28 @@ def test_times_matches_dense_product(system):
     _, lin, H = system
     x = lin.g
     np.testing.assert_allclose(flat(lin.times(x)), H @ flat(x), rtol=1e-12, atol=1e-9 * np.abs(H @ flat(x)).max())
+
+
+@pytest.mark.parametrize("generic", [False, True], ids=["compiled", "gtsam"])
+def test_the_banded_sparse_path_equals_the_dense_one(small_window, monkeypatch, generic):
+    """Above DENSE_LIMIT the reduced system stays sparse and is factorised as a band (RCM ordering):
+    the same solution as the dense path, also with frozen unknowns (EBA's x1), to 1e-9."""
+    import fusion.solver.models as models
+    from fusion import FusionProblem
+
+    problem = small_window.problem
+    if generic:
+        problem = FusionProblem(problem.graph, problem.x_star_values, problem.gps, problem.fixed, fast_path=False)
+    x = problem.x_star
+    dense_lin = problem.model.linearize(x)
+    monkeypatch.setattr(models, "DENSE_LIMIT", 0)
+    sparse_lin = problem.model.linearize(x)
+    assert sparse_lin.sparse and not dense_lin.sparse
+    damping = dense_lin.diagonal() * 1e-3
+    rhs = Step.stack([-dense_lin.g] + [dense_lin.column(int(i)) for i in problem.x1_index])
+    for frozen in (None, problem.x1_index):
+        a, b = dense_lin.solve(damping, rhs, frozen), sparse_lin.solve(damping, rhs, frozen)
+        scale = np.abs(a.reduced).max()
+        np.testing.assert_allclose(b.reduced, a.reduced, atol=1e-9 * scale)
+        np.testing.assert_allclose(b.points, a.points, atol=1e-9 * scale)
+    np.testing.assert_allclose(sparse_lin.column(4).reduced, dense_lin.column(4).reduced, atol=1e-12)

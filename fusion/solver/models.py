@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 from factors.projection import ProjectionFactors
 
 from ..errors import InvalidProblemError
-from .normal import NormalEquations, PointBlocks, Step
+from .normal import DENSE_LIMIT, NormalEquations, PointBlocks, Step
 
 
 class ResidualModel(Protocol):
@@ -108,7 +108,8 @@ class ProjectionModel:
         W_pattern = sp.bsr_matrix((np.zeros((len(pairs), 6, 3)), self._W_indices, self._W_indptr),
                                   shape=(6 * nc, 3 * npt))
         self._blocks = PointBlocks.of(W_pattern, npt)  # the same for every linearisation of this window
-        self._U_index = np.nonzero(np.kron(np.eye(nc, dtype=bool), np.ones((6, 6), bool)))
+        block = np.arange(nc).repeat(36)  # the entries of U's 6 x 6 diagonal blocks, row-major
+        self._U_index = (6 * block + np.tile(np.arange(6).repeat(6), nc), 6 * block + np.tile(np.arange(6), 6 * nc))
 
     # --- state ----------------------------------------------------------------------------------
     def state_from_values(self, values: gtsam.Values) -> ProjectionState:
@@ -146,8 +147,11 @@ class ProjectionModel:
         _, U_blocks, g_c, V, g_p, W_blocks = self.factors.normal_equations(
             state.R, state.t, state.points, self.obs_camera, self.obs_point, self.cam_slot, self.pt_slot,
             self._w_block, nc, npt, len(self._W_indices))
-        U = np.zeros((6 * nc, 6 * nc))
-        U[self._U_index] = U_blocks.ravel()  # a pose block only meets itself: U is block-diagonal
+        if 6 * nc > DENSE_LIMIT:  # a long sequence: U block-diagonal and sparse, the reduced system a band
+            U = sp.bsr_matrix((U_blocks, np.arange(nc), np.arange(nc + 1)), shape=(6 * nc, 6 * nc))
+        else:
+            U = np.zeros((6 * nc, 6 * nc))
+            U[self._U_index] = U_blocks.ravel()  # a pose block only meets itself: U is block-diagonal
         W = sp.bsr_matrix((W_blocks, self._W_indices, self._W_indptr), shape=(6 * nc, 3 * npt))
         return NormalEquations(U=U, W=W, V=V, g=Step(g_c.ravel(), g_p), blocks=self._blocks)
 
@@ -255,9 +259,12 @@ class GraphModel:
         for a in range(3):
             for b in range(3):
                 V[:, a, b] = Hpp.diagonal(b - a)[base + min(a, b)] if npt else 0.0
-        return NormalEquations(
-            U=H[:nr, :nr].toarray(), W=H[:nr, nr:].tocsr(), V=V, g=Step(g[:nr], g[nr:].reshape(-1, 3))
-        )
+        U = H[:nr, :nr]
+        W = sp.bsr_matrix(H[:nr, nr:].tocsr(), blocksize=(1, 3))
+        if nr > DENSE_LIMIT:  # a large graph: U stays sparse, the reduced system is banded
+            return NormalEquations(U=U.tocsr(), W=W, V=V, g=Step(g[:nr], g[nr:].reshape(-1, 3)),
+                                   blocks=PointBlocks.of(W, npt, U))
+        return NormalEquations(U=U.toarray(), W=W, V=V, g=Step(g[:nr], g[nr:].reshape(-1, 3)))
 
     def retract(self, values: gtsam.Values, step: Step) -> gtsam.Values:
         delta = gtsam.VectorValues()

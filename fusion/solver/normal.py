@@ -5,21 +5,27 @@ The unknowns are split as in Triggs et al. (the paper's [14], used in Sec. 4.1):
     H = ( U   W )    U: "reduced" unknowns (poses, and any other variable that is not eliminated),
         ( W^T V )    V: 3x3 block-diagonal, one block per eliminated point,  W: block-sparse coupling.
 
-``solve`` eliminates the point blocks, factorises the small dense reduced camera system once by
-Cholesky and back-substitutes any number of right-hand sides: IBA needs two (Eq. 17), EBA 1 + 3 per
-GPS key (Eq. 19). Nothing of the size of the whole window is ever dense.
+``solve`` eliminates the point blocks, factorises the reduced camera system once by Cholesky and
+back-substitutes any number of right-hand sides: IBA needs two (Eq. 17), EBA 1 + 3 per GPS key
+(Eq. 19). Nothing of the size of the whole window is ever dense. The reduced system is dense for a
+window (up to ``DENSE_LIMIT`` reduced unknowns); above, it is block-sparse and factorised as a band
+(reverse Cuthill-McKee ordering, LAPACK's banded Cholesky): a sequence's cameras only meet their
+neighbours, so a whole drive's system is a narrow band (``sparse_solver``).
 
 H = 2 J^T J and g = 2 J^T E as in the paper (Sec. 3), for e(x) = ||E(x)||^2.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from functools import cached_property
 
 import numba
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from ..errors import SingularSystemError
 
@@ -68,6 +74,12 @@ class Step:
         return cls(np.stack([s.reduced for s in steps], 1), np.stack([s.points for s in steps], 2))
 
 
+# Reduced unknowns above which the reduced camera system is kept sparse (U too) and factorised as a
+# band (measured on the synthetic window, benchmarks/window_speed.py: dense and banded are even near
+# k = 100 keyframes; at k = 160 the band is several times faster).
+DENSE_LIMIT = 600
+
+
 @dataclass(frozen=True)
 class PointBlocks:
     """The sparsity of W grouped by point: the first reduced row of each (H, 3) block, and the blocks
@@ -75,24 +87,46 @@ class PointBlocks:
     a window: its model computes it once and every linearisation reuses it."""
 
     H: int
+    n_rows: int  # reduced unknowns
     block_row: np.ndarray
     by_point: np.ndarray
     point_ptr: np.ndarray
+    coupled: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # blocks U couples too
 
     @classmethod
-    def of(cls, W: sp.bsr_matrix, n_points: int) -> "PointBlocks":
+    def of(cls, W: sp.bsr_matrix, n_points: int, U: sp.spmatrix | None = None) -> "PointBlocks":
         h = W.blocksize[0]
         block_row = h * np.repeat(np.arange(len(W.indptr) - 1), np.diff(W.indptr))
         by_point = np.argsort(W.indices, kind="stable")
         point_ptr = np.searchsorted(W.indices[by_point], np.arange(n_points + 1))
-        return cls(h, block_row, by_point, point_ptr)
+        coupled = np.zeros((0, 2), np.int64)
+        if U is not None and sp.issparse(U):
+            upper = sp.triu(U).tocoo()
+            coupled = np.unique(np.column_stack([upper.row // h, upper.col // h]), axis=0)
+        return cls(h, W.shape[0], block_row, by_point, point_ptr, coupled)
+
+    @cached_property
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The block pattern of the reduced system: every pair (a <= b) of H-row blocks that a point
+        or U couples, and the diagonal ones, as (n, 2) block indices, sorted; and, for every pair the
+        elimination visits (in its order), the pair's slot. Computed once, for the sparse path."""
+        n_blocks = self.n_rows // self.H
+        visited = _visited_pairs(self.block_row // self.H, self.by_point, self.point_ptr, n_blocks)
+        keys = np.concatenate([visited, np.arange(n_blocks, dtype=np.int64) * (n_blocks + 1),
+                               self.coupled[:, 0] * n_blocks + self.coupled[:, 1]])
+        unique, inverse = np.unique(keys, return_inverse=True)
+        return np.column_stack([unique // n_blocks, unique % n_blocks]), inverse[:len(visited)]
+
+    @cached_property
+    def band(self) -> "BandLayout":
+        return BandLayout.of(self.pairs[0], self.H, self.n_rows // self.H)
 
 
 @dataclass(frozen=True)
 class NormalEquations:
     """H = [[U, W], [W^T, V]] and g = (g_reduced, g_points)."""
 
-    U: np.ndarray  # (nr, nr) dense
+    U: np.ndarray | sp.spmatrix  # (nr, nr): dense up to DENSE_LIMIT reduced unknowns, else sparse
     W: sp.bsr_matrix  # (nr, 3 np), blocks of (h, 3): h reduced rows against one point
     V: np.ndarray  # (np, 3, 3)
     g: Step
@@ -104,9 +138,14 @@ class NormalEquations:
         if self.blocks is None:
             object.__setattr__(self, "blocks", PointBlocks.of(self.W, self.V.shape[0]))
 
+    @property
+    def sparse(self) -> bool:
+        return sp.issparse(self.U)
+
     def diagonal(self) -> Step:
         """diag(H), the LM damping pattern of Sec. 3.1."""
-        return Step(np.diag(self.U).copy(), np.diagonal(self.V, axis1=1, axis2=2).copy())
+        diag_u = self.U.diagonal() if self.sparse else np.diag(self.U).copy()
+        return Step(np.asarray(diag_u, float), np.diagonal(self.V, axis1=1, axis2=2).copy())
 
     def times(self, x: Step) -> Step:
         """H x for one step (tests, and Eq. 21)."""
@@ -122,7 +161,13 @@ class NormalEquations:
         blocks = slice(W.indptr[row_block], W.indptr[row_block + 1])
         points = np.zeros((self.V.shape[0], 3))
         points[W.indices[blocks]] = W.data[blocks, offset, :]
-        return Step(self.U[:, index].copy(), points)
+        if self.sparse:
+            unit = np.zeros(self.U.shape[1])
+            unit[index] = 1.0
+            u = np.asarray(self.U @ unit)  # U is symmetric: its column is U e_index
+        else:
+            u = self.U[:, index].copy()
+        return Step(u, points)
 
     def solve(self, damping: Step, rhs: Step, frozen: np.ndarray | None = None) -> Step:
         """Solve (H + diag(damping)) X = rhs for one or several right-hand sides.
@@ -134,7 +179,15 @@ class NormalEquations:
         bc = np.ascontiguousarray(rhs.reduced if multi else rhs.reduced[:, None], float)
         bp = np.ascontiguousarray(rhs.points if multi else rhs.points[:, :, None], float)
         b = self.blocks
-        eliminate, back_substitute = KERNELS[b.H]
+        eliminate, back_substitute, _ = KERNELS[b.H]
+        if self.sparse:
+            S_blocks, r, V_inv, ok = _eliminate_blocks(self.U, damping.reduced, self.W, b, self.V, damping.points,
+                                                       bc, bp)
+            if not ok:
+                raise SingularSystemError("a point block of the damped hessian is singular")
+            xc = banded_cholesky_solve(b.band, S_blocks, r, frozen)
+            xp = back_substitute(self.W.data, b.block_row, b.by_point, b.point_ptr, V_inv, bp, xc)
+            return Step(xc, xp) if multi else Step(xc[:, 0], xp[:, :, 0])
         S, r, V_inv, ok = eliminate(self.U, damping.reduced, self.W.data, b.block_row, b.by_point, b.point_ptr,
                                     self.V, damping.points, bc, bp)
         if not ok:
@@ -148,6 +201,82 @@ class NormalEquations:
             xc[active] = _cholesky_solve(S[np.ix_(active, active)], r[active])
         xp = back_substitute(self.W.data, b.block_row, b.by_point, b.point_ptr, V_inv, bp, xc)
         return Step(xc, xp) if multi else Step(xc[:, 0], xp[:, :, 0])
+
+
+def _eliminate_blocks(U: sp.spmatrix, d_red: np.ndarray, W: sp.bsr_matrix, b: PointBlocks, V: np.ndarray,
+                      d_pts: np.ndarray, bc: np.ndarray, bp: np.ndarray):
+    """The point elimination into the blocks of the reduced system's pattern (``PointBlocks.pairs``),
+    each block starting from U's (and the damping on the diagonal)."""
+    pairs, slots = b.pairs
+    H = b.H
+    n_blocks = b.n_rows // H
+    upper = sp.triu(U).tocoo()
+    slot = np.searchsorted(pairs[:, 0] * n_blocks + pairs[:, 1], (upper.row // H) * n_blocks + upper.col // H)
+    start = np.zeros((len(pairs), H, H))
+    start[slot, upper.row % H, upper.col % H] = upper.data
+    diagonal = np.flatnonzero(pairs[:, 0] == pairs[:, 1])
+    start[diagonal[:, None], np.arange(H), np.arange(H)] += d_red.reshape(-1, H)[pairs[diagonal, 0]]
+    return KERNELS[H][2](start, slots, W.data, b.block_row, b.by_point, b.point_ptr, V, d_pts, bc, bp)
+
+
+@dataclass(frozen=True)
+class BandLayout:
+    """Where the blocks of a block-sparse symmetric S go in LAPACK's upper band storage after a
+    reverse Cuthill-McKee ordering of the blocks (``ab[u + i - j, j] = S[i, j]``): a sequence's
+    cameras only meet their neighbours, so the band is narrow. Fixed for a pattern."""
+
+    perm: np.ndarray  # new unknown -> old
+    source: np.ndarray  # entries of blocks.ravel() that land above the diagonal (or on it)
+    row: np.ndarray  # their (new) row and column
+    col: np.ndarray
+    u: int  # upper bandwidth
+
+    @classmethod
+    def of(cls, pairs: np.ndarray, H: int, n_blocks: int) -> "BandLayout":
+        graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n_blocks, n_blocks))
+        order = reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True)
+        rank = np.empty(n_blocks, int)
+        rank[order] = np.arange(n_blocks)
+        a, c = rank[pairs[:, 0]], rank[pairs[:, 1]]
+        i, j = np.meshgrid(np.arange(H), np.arange(H), indexing="ij")
+        row = (a[:, None, None] * H + i).ravel()
+        col = (c[:, None, None] * H + j).ravel()
+        # a diagonal block holds only its upper triangle; a block that the ordering put below the
+        # diagonal goes above it transposed
+        keep = ~np.repeat(pairs[:, 0] == pairs[:, 1], H * H) | np.tile((i <= j).ravel(), len(pairs))
+        source = np.flatnonzero(keep)
+        row, col = row[keep], col[keep]
+        below = row > col
+        row[below], col[below] = col[below].copy(), row[below].copy()
+        perm = (order[:, None] * H + np.arange(H)).ravel()
+        return cls(perm, source, row, col, int((col - row).max(initial=0)))
+
+
+def banded_cholesky_solve(layout: BandLayout, blocks: np.ndarray, r: np.ndarray,
+                          frozen: np.ndarray | None = None) -> np.ndarray:
+    """S x = r for the block-sparse S of ``layout`` (its pattern's blocks in ``blocks``) by LAPACK's
+    banded Cholesky. Frozen unknowns are held at 0 (their rows and columns made the identity's)."""
+    n = len(layout.perm)
+    value = blocks.ravel()[layout.source]
+    rhs = r[layout.perm].copy()
+    if frozen is not None and len(frozen):
+        held = np.zeros(n, bool)
+        held[np.argsort(layout.perm)[frozen]] = True
+        value[(held[layout.row] | held[layout.col]) & (layout.row != layout.col)] = 0.0
+        value[held[layout.row] & (layout.row == layout.col)] = 1.0
+        rhs[held] = 0.0
+    ab = np.zeros((layout.u + 1, n))
+    ab[layout.u + layout.row - layout.col, layout.col] = value
+    try:
+        factor = scipy.linalg.cholesky_banded(ab, overwrite_ab=True, lower=False, check_finite=False)
+    except np.linalg.LinAlgError as exc:
+        raise SingularSystemError("the reduced camera system is not positive definite") from exc
+    x = scipy.linalg.cho_solve_banded((factor, False), rhs, check_finite=False)
+    if not np.all(np.isfinite(x)):
+        raise SingularSystemError("the reduced camera system is numerically singular")
+    out = np.empty_like(x)
+    out[layout.perm] = x
+    return out
 
 
 def _cholesky_solve(S: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -191,81 +320,172 @@ def _inverse3(V, d, out) -> bool:
     return True
 
 
-def _kernels(H: int):
-    """The elimination and back substitution for blocks of H reduced rows (6: a pose of the compiled
-    path; 1: GTSAM's scalar rows on the generic path): H known to the compiler, so the block loops
-    are unrolled (~25 % faster than one kernel for every H)."""
-
-    @numba.njit(cache=True)
-    def eliminate(U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
-        k = bc.shape[1]
-        npt = V.shape[0]
-        S = U.copy()
-        for i in range(S.shape[0]):
-            S[i, i] += d_red[i]
-        r = bc.copy()
-        V_inv = np.empty((npt, 3, 3))
-        views = 1
-        for p in range(npt):
-            views = max(views, point_ptr[p + 1] - point_ptr[p])
-        Y = np.empty((views, H, 3))
-        for p in range(npt):
-            Vi = V_inv[p]
-            if not _inverse3(V[p], d_pts[p], Vi):
-                return S, r, V_inv, False
-            lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
-            for q in range(n):
-                a = by_point[lo + q]
-                ra = block_row[a]
-                for i in range(H):
-                    w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
-                    y0 = w0 * Vi[0, 0] + w1 * Vi[1, 0] + w2 * Vi[2, 0]
-                    y1 = w0 * Vi[0, 1] + w1 * Vi[1, 1] + w2 * Vi[2, 1]
-                    y2 = w0 * Vi[0, 2] + w1 * Vi[1, 2] + w2 * Vi[2, 2]
-                    Y[q, i, 0], Y[q, i, 1], Y[q, i, 2] = y0, y1, y2
-                    for c in range(k):
-                        r[ra + i, c] -= y0 * bp[p, 0, c] + y1 * bp[p, 1, c] + y2 * bp[p, 2, c]
-            for qa in range(n):  # blocks come in increasing row order: each pair once, above the diagonal
-                a = by_point[lo + qa]
-                ra = block_row[a]
+# H is the block height: 6 for a pose of the compiled path, 1 for GTSAM's scalar rows on the generic
+# path. Each kernel is inlined into one entry point per H (below), so that H is a constant for the
+# compiler and the block loops unroll (~25 % faster than with H a runtime value).
+@numba.njit(cache=True, inline="always")
+def _eliminate(H, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+    k = bc.shape[1]
+    npt = V.shape[0]
+    S = U.copy()
+    for i in range(S.shape[0]):
+        S[i, i] += d_red[i]
+    r = bc.copy()
+    V_inv = np.empty((npt, 3, 3))
+    views = 1
+    for p in range(npt):
+        views = max(views, point_ptr[p + 1] - point_ptr[p])
+    Y = np.empty((views, H, 3))
+    for p in range(npt):
+        Vi = V_inv[p]
+        if not _inverse3(V[p], d_pts[p], Vi):
+            return S, r, V_inv, False
+        lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
+        for q in range(n):
+            a = by_point[lo + q]
+            ra = block_row[a]
+            for i in range(H):
+                w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
+                y0 = w0 * Vi[0, 0] + w1 * Vi[1, 0] + w2 * Vi[2, 0]
+                y1 = w0 * Vi[0, 1] + w1 * Vi[1, 1] + w2 * Vi[2, 1]
+                y2 = w0 * Vi[0, 2] + w1 * Vi[1, 2] + w2 * Vi[2, 2]
+                Y[q, i, 0], Y[q, i, 1], Y[q, i, 2] = y0, y1, y2
+                for c in range(k):
+                    r[ra + i, c] -= y0 * bp[p, 0, c] + y1 * bp[p, 1, c] + y2 * bp[p, 2, c]
+        for qa in range(n):  # blocks come in increasing row order: each pair once, above the diagonal
+            a = by_point[lo + qa]
+            ra = block_row[a]
+            for i in range(H):
+                y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
+                for j in range(i, H):
+                    S[ra + i, ra + j] -= y0 * Wd[a, j, 0] + y1 * Wd[a, j, 1] + y2 * Wd[a, j, 2]
+            for qb in range(qa + 1, n):
+                b = by_point[lo + qb]
+                rb = block_row[b]
                 for i in range(H):
                     y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
-                    for j in range(i, H):
-                        S[ra + i, ra + j] -= y0 * Wd[a, j, 0] + y1 * Wd[a, j, 1] + y2 * Wd[a, j, 2]
-                for qb in range(qa + 1, n):
-                    b = by_point[lo + qb]
-                    rb = block_row[b]
-                    for i in range(H):
-                        y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
-                        for j in range(H):
-                            S[ra + i, rb + j] -= y0 * Wd[b, j, 0] + y1 * Wd[b, j, 1] + y2 * Wd[b, j, 2]
-        return S, r, V_inv, True
+                    for j in range(H):
+                        S[ra + i, rb + j] -= y0 * Wd[b, j, 0] + y1 * Wd[b, j, 1] + y2 * Wd[b, j, 2]
+    return S, r, V_inv, True
 
-    @numba.njit(cache=True)
-    def back_substitute(Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
-        npt, _, k = bp.shape
-        xp = np.empty((npt, 3, k))
-        t = np.empty((3, k))
-        for p in range(npt):
-            for j in range(3):
+@numba.njit(cache=True, inline="always")
+def _back_substitute(H, Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
+    npt, _, k = bp.shape
+    xp = np.empty((npt, 3, k))
+    t = np.empty((3, k))
+    for p in range(npt):
+        for j in range(3):
+            for c in range(k):
+                t[j, c] = bp[p, j, c]
+        for q in range(point_ptr[p], point_ptr[p + 1]):
+            a = by_point[q]
+            ra = block_row[a]
+            for i in range(H):
+                w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
                 for c in range(k):
-                    t[j, c] = bp[p, j, c]
-            for q in range(point_ptr[p], point_ptr[p + 1]):
-                a = by_point[q]
-                ra = block_row[a]
+                    x = xc[ra + i, c]
+                    t[0, c] -= w0 * x
+                    t[1, c] -= w1 * x
+                    t[2, c] -= w2 * x
+        for j in range(3):
+            for c in range(k):
+                xp[p, j, c] = V_inv[p, j, 0] * t[0, c] + V_inv[p, j, 1] * t[1, c] + V_inv[p, j, 2] * t[2, c]
+    return xp
+
+@numba.njit(cache=True, inline="always")
+def _eliminate_blocks_kernel(H, S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+    """As ``_eliminate``, into the pair blocks ``S[slots[t]]`` of the sparse pattern."""
+    k = bc.shape[1]
+    npt = V.shape[0]
+    r = bc.copy()
+    V_inv = np.empty((npt, 3, 3))
+    views = 1
+    for p in range(npt):
+        views = max(views, point_ptr[p + 1] - point_ptr[p])
+    Y = np.empty((views, H, 3))
+    t = 0
+    for p in range(npt):
+        Vi = V_inv[p]
+        if not _inverse3(V[p], d_pts[p], Vi):
+            return S, r, V_inv, False
+        lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
+        for q in range(n):
+            a = by_point[lo + q]
+            ra = block_row[a]
+            for i in range(H):
+                w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
+                y0 = w0 * Vi[0, 0] + w1 * Vi[1, 0] + w2 * Vi[2, 0]
+                y1 = w0 * Vi[0, 1] + w1 * Vi[1, 1] + w2 * Vi[2, 1]
+                y2 = w0 * Vi[0, 2] + w1 * Vi[1, 2] + w2 * Vi[2, 2]
+                Y[q, i, 0], Y[q, i, 1], Y[q, i, 2] = y0, y1, y2
+                for c in range(k):
+                    r[ra + i, c] -= y0 * bp[p, 0, c] + y1 * bp[p, 1, c] + y2 * bp[p, 2, c]
+        for qa in range(n):
+            a = by_point[lo + qa]
+            block = S[slots[t]]
+            t += 1
+            for i in range(H):
+                y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
+                for j in range(i, H):
+                    block[i, j] -= y0 * Wd[a, j, 0] + y1 * Wd[a, j, 1] + y2 * Wd[a, j, 2]
+            for qb in range(qa + 1, n):
+                b = by_point[lo + qb]
+                block = S[slots[t]]
+                t += 1
                 for i in range(H):
-                    w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
-                    for c in range(k):
-                        x = xc[ra + i, c]
-                        t[0, c] -= w0 * x
-                        t[1, c] -= w1 * x
-                        t[2, c] -= w2 * x
-            for j in range(3):
-                for c in range(k):
-                    xp[p, j, c] = V_inv[p, j, 0] * t[0, c] + V_inv[p, j, 1] * t[1, c] + V_inv[p, j, 2] * t[2, c]
-        return xp
-
-    return eliminate, back_substitute
+                    y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
+                    for j in range(H):
+                        block[i, j] -= y0 * Wd[b, j, 0] + y1 * Wd[b, j, 1] + y2 * Wd[b, j, 2]
+    return S, r, V_inv, True
 
 
-KERNELS = {1: _kernels(1), 6: _kernels(6)}
+@numba.njit(cache=True)
+def _eliminate_1(U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+    return _eliminate(1, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp)
+
+
+@numba.njit(cache=True)
+def _eliminate_6(U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+    return _eliminate(6, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp)
+
+
+@numba.njit(cache=True)
+def _back_substitute_1(Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
+    return _back_substitute(1, Wd, block_row, by_point, point_ptr, V_inv, bp, xc)
+
+
+@numba.njit(cache=True)
+def _back_substitute_6(Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
+    return _back_substitute(6, Wd, block_row, by_point, point_ptr, V_inv, bp, xc)
+
+
+@numba.njit(cache=True)
+def _eliminate_blocks_1(S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+    return _eliminate_blocks_kernel(1, S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp)
+
+
+@numba.njit(cache=True)
+def _eliminate_blocks_6(S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+    return _eliminate_blocks_kernel(6, S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp)
+
+
+KERNELS = {1: (_eliminate_1, _back_substitute_1, _eliminate_blocks_1),
+           6: (_eliminate_6, _back_substitute_6, _eliminate_blocks_6)}
+
+
+@numba.njit(cache=True)
+def _visited_pairs(block, by_point, point_ptr, n_blocks):
+    """block_a * n_blocks + block_b for every pair (qa <= qb) of a point's blocks, in the elimination's order."""
+    total = 0
+    for p in range(len(point_ptr) - 1):
+        n = point_ptr[p + 1] - point_ptr[p]
+        total += n * (n + 1) // 2
+    out = np.empty(total, np.int64)
+    t = 0
+    for p in range(len(point_ptr) - 1):
+        lo, hi = point_ptr[p], point_ptr[p + 1]
+        for qa in range(lo, hi):
+            for qb in range(qa, hi):
+                out[t] = block[by_point[qa]] * n_blocks + block[by_point[qb]]
+                t += 1
+    return out
