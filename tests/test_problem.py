@@ -29,7 +29,7 @@ def test_e_and_c(parts, small_window):
 
 def test_gps_key_absent_from_graph(parts):
     graph, values, _, fixed = parts
-    with pytest.raises(InvalidProblemError, match="not a pose of the graph"):
+    with pytest.raises(InvalidProblemError, match="not a variable with a position"):
         FusionProblem(graph, values, {X(999): np.zeros(3)}, fixed)
 
 

@@ -7,8 +7,9 @@ generic linearisation or the compiled projection factors) and the Schur-compleme
 """
 
 from .lm import bundle_adjust, levenberg_marquardt
+from .optimizer import FusionOptimizer, minimise
 from .problem import FusionProblem, FusionResult, IterationRecord
 from .strategies import EBA, IBA, STRATEGIES, UBA, Strategy, make_strategy, refine
 
-__all__ = ["EBA", "IBA", "STRATEGIES", "UBA", "FusionProblem", "FusionResult", "IterationRecord", "Strategy",
-           "bundle_adjust", "levenberg_marquardt", "make_strategy", "refine"]
+__all__ = ["EBA", "IBA", "STRATEGIES", "UBA", "FusionOptimizer", "FusionProblem", "FusionResult", "IterationRecord",
+           "Strategy", "bundle_adjust", "levenberg_marquardt", "make_strategy", "minimise", "refine"]

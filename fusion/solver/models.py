@@ -17,6 +17,7 @@ Reduced unknowns (poses and any non-point variable) come first, in sorted key or
 
 from __future__ import annotations
 
+from collections.abc import Callable, Set
 from dataclasses import dataclass
 from typing import Protocol, Union
 
@@ -41,6 +42,8 @@ class ResidualModel(Protocol):
     def linearize(self, state: "State") -> NormalEquations: ...
     def retract(self, state: "State", step: Step) -> "State": ...
     def position(self, state: "State", key: int) -> np.ndarray: ...
+    def rotation(self, state: "State", key: int) -> np.ndarray: ...
+    def index_of(self, key: int) -> tuple[str, np.ndarray] | None: ...
     def to_values(self, state: "State") -> gtsam.Values: ...
 
 
@@ -133,6 +136,19 @@ class ProjectionModel:
     def position(self, state: ProjectionState, key: int) -> np.ndarray:
         return state.t[self._camera_row[key]]
 
+    def rotation(self, state: ProjectionState, key: int) -> np.ndarray:
+        return state.R[self._camera_row[key]]
+
+    def index_of(self, key: int) -> tuple[str, np.ndarray] | None:
+        """Where variable ``key``'s unknowns are: ("reduced", its indices) or ("point", [its point])."""
+        if key in self.position_index:
+            start = int(self.position_index[key][0]) - 3
+            return "reduced", np.arange(start, start + 6)
+        hit = np.flatnonzero(self.point_keys == np.uint64(key))
+        if len(hit) and self.pt_slot[hit[0]] >= 0:
+            return "point", np.array([self.pt_slot[hit[0]]])
+        return None
+
     # --- e(x) and its linearisation --------------------------------------------------------------
     def residuals(self, state: ProjectionState) -> np.ndarray:
         """Whitened residuals (m, 2), one row per factor."""
@@ -167,6 +183,53 @@ class ProjectionModel:
 
 
 # --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PositionKind:
+    """A GTSAM variable type with a position: how to read its (R, t) and rebuild it at a new (R, t)
+    with the rest of its tangent step (a camera's calibration, a NavState's velocity)."""
+
+    name: str
+    get: Callable[[gtsam.Values, int], object]
+    pose: Callable[[object], tuple[np.ndarray, np.ndarray]]  # camera-to-world (or body-to-world) R, t
+    rebuild: Callable[[object, np.ndarray, np.ndarray, np.ndarray], object]
+
+
+def _pinhole(name: str) -> PositionKind:
+    camera = getattr(gtsam, f"PinholeCamera{name}")
+
+    def rebuild(cam, R, t, rest):
+        calibration = cam.calibration()
+        calibration = calibration.retract(rest) if len(rest) else calibration
+        return camera(gtsam.Pose3(gtsam.Rot3(R), t), calibration)
+
+    return PositionKind(f"PinholeCamera{name}", lambda v, k: getattr(v, f"atPinholeCamera{name}")(k),
+                        lambda c: (c.pose().rotation().matrix(), c.pose().translation()), rebuild)
+
+
+# Every kind's tangent starts (rotation, translation): GTSAM moves the translation by R v (Pose3's
+# Expmap, PinholeCamera's pose, NavState's retract alike), our chart by u in the world frame (C1 = I).
+POSITION_KINDS = [
+    PositionKind("Pose3", lambda v, k: v.atPose3(k), lambda p: (p.rotation().matrix(), p.translation()),
+                 lambda p, R, t, rest: gtsam.Pose3(gtsam.Rot3(R), t)),
+    PositionKind("NavState", lambda v, k: v.atNavState(k), lambda n: (n.attitude().matrix(), n.position()),
+                 lambda n, R, t, rest: gtsam.NavState(gtsam.Rot3(R), t, n.velocity() + n.attitude().matrix() @ rest)),
+    *(_pinhole(name) for name in ("Cal3_S2", "Cal3Bundler", "Cal3DS2", "Cal3Fisheye", "Cal3Unified", "Cal3f")),
+]
+
+
+def position_kind(values: gtsam.Values, key: int, dim: int) -> PositionKind | None:
+    """The kind of the variable ``key`` if it has a position (Pose3, PinholeCamera*, NavState)."""
+    if dim < 6:
+        return None
+    for kind in POSITION_KINDS:
+        try:
+            kind.get(values, key)
+        except RuntimeError:
+            continue
+        return kind
+    return None
+
+
 class GraphModel:
     """e(x) = 2 * graph.error(x) for any GTSAM graph, linearised by GTSAM."""
 
@@ -179,7 +242,8 @@ class GraphModel:
             raise InvalidProblemError(f"values have no entry for graph key {gtsam.DefaultKeyFormatter(missing[0])}")
         zero = values.zeroVectors()
         dims = {k: len(zero.at(k)) for k in keys}
-        self._is_pose = {k: _is_pose3(values, k) for k in keys}
+        self._kind = {k: position_kind(values, k, dims[k]) for k in keys}
+        self._is_pose = {k: self._kind[k] is not None for k in keys}
         free = [k for k in keys if k not in fixed]
 
         # eliminate dim-3 non-pose variables that share no factor with each other (greedy)
@@ -218,8 +282,23 @@ class GraphModel:
     def error(self, values: gtsam.Values) -> float:
         return 2.0 * self.graph.error(values)
 
+    def _pose(self, values: gtsam.Values, key: int) -> tuple[np.ndarray, np.ndarray]:
+        kind = self._kind[key]
+        return kind.pose(kind.get(values, key))
+
     def position(self, values: gtsam.Values, key: int) -> np.ndarray:
-        return values.atPose3(key).translation()
+        return self._pose(values, key)[1]
+
+    def rotation(self, values: gtsam.Values, key: int) -> np.ndarray:
+        return self._pose(values, key)[0]
+
+    def index_of(self, key: int) -> tuple[str, np.ndarray] | None:
+        """Where variable ``key``'s unknowns are: ("reduced", its indices) or ("point", [its point])."""
+        if key in self.point_keys:
+            return "point", np.array([self.point_keys.index(key)])
+        if key in self._our_offset:
+            return "reduced", self._our_offset[key] + np.arange(self._dims[key])
+        return None
 
     def to_values(self, values: gtsam.Values) -> gtsam.Values:
         return values
@@ -231,7 +310,7 @@ class GraphModel:
             base, d = self._gtsam_offset[k], self._dims[k]
             block = np.eye(d)
             if self._is_pose[k]:
-                block[3:, 3:] = values.atPose3(k).rotation().matrix().T
+                block[3:6, 3:6] = self.rotation(values, k).T
             r, c = np.nonzero(block)
             rows.append(base + r)
             cols.append(ours + c)
@@ -272,9 +351,12 @@ class GraphModel:
         for k in self.reduced_keys:
             o, d = self._our_offset[k], self._dims[k]
             x = step.reduced[o : o + d]
-            if self._is_pose[k]:
-                pose = values.atPose3(k)
-                poses[k] = gtsam.Pose3(pose.rotation().compose(gtsam.Rot3.Expmap(x[:3])), pose.translation() + x[3:])
+            if self._is_pose[k]:  # rebuilt in our chart: R Exp(w), t + u exactly
+                kind = self._kind[k]
+                variable = kind.get(values, k)
+                R, t = kind.pose(variable)
+                R_new = gtsam.Rot3(R).compose(gtsam.Rot3.Expmap(x[:3])).matrix()
+                poses[k] = kind.rebuild(variable, R_new, t + x[3:6], x[6:])
                 delta.insert(k, np.zeros(d))
             else:
                 delta.insert(k, x)
@@ -286,9 +368,85 @@ class GraphModel:
         return new
 
 
-def _is_pose3(values: gtsam.Values, key: int) -> bool:
-    try:
-        values.atPose3(key)
-    except RuntimeError:
-        return False
-    return True
+# --------------------------------------------------------------------------------------------------
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+class LeverArmModel:
+    """A residual model whose GPS-keyed poses are charted at their antenna, ``t + R l`` (``l`` in the
+    body frame): (R, a) + (w, u) = (R Exp(w), a + u), the body origin following as t = a - R l.
+
+    The antenna position is then exactly linear in the unknowns (C1 = I, C2 = 0 in Eq. 8), so UBA and
+    IBA minimise the antenna's distance to the GPS and EBA's c_alpha(x) = 0 holds as without a lever
+    arm. The image Jacobians of the wrapped model (world-translation chart) are converted per pose:
+    d t = u + R [l]x w, i.e. J' = J T with T = [[I, 0], [R [l]x, I]] on (w, u) (U' = T^T U T,
+    W' = T^T W, g' = T^T g)."""
+
+    def __init__(self, model: ResidualModel, lever_arm: np.ndarray, keys: Set[int]):
+        self.model = model
+        self.lever_arm = np.asarray(lever_arm, float).reshape(3)
+        self.keys = [int(k) for k in keys]
+        self.fixed = model.fixed
+        self.position_index = model.position_index
+        self.factors = getattr(model, "factors", None)
+
+    def error(self, state: State) -> float:
+        return self.model.error(state)
+
+    def position(self, state: State, key: int) -> np.ndarray:
+        p = self.model.position(state, key)
+        return p + self.model.rotation(state, key) @ self.lever_arm if key in self.keys else p
+
+    def rotation(self, state: State, key: int) -> np.ndarray:
+        return self.model.rotation(state, key)
+
+    def index_of(self, key: int) -> tuple[str, np.ndarray] | None:
+        return self.model.index_of(key)
+
+    def to_values(self, state: State) -> gtsam.Values:
+        return self.model.to_values(state)
+
+    def _blocks(self, state: State) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """(rotation indices, translation indices, R [l]x) of every antenna-charted pose."""
+        out = []
+        for k in self.keys:
+            u = self.model.position_index[k]
+            out.append((u - 3, u, self.model.rotation(state, k) @ _skew(self.lever_arm)))
+        return out
+
+    def chart(self, state: State, n: int) -> sp.csr_matrix:
+        """T (n x n) with d_ours-of-the-wrapped-model = T d_antenna."""
+        T = sp.identity(n, format="lil")
+        for w, u, A in self._blocks(state):
+            T[np.ix_(u, w)] = A
+        return T.tocsr()
+
+    def linearize(self, state: State) -> NormalEquations:
+        lin = self.model.linearize(state)
+        nr = len(lin.g.reduced)
+        T = self.chart(state, nr)
+        U = T.T @ lin.U @ T
+        U = U if sp.issparse(lin.U) else np.asarray(U)
+        g = T.T @ lin.g.reduced
+        if lin.W.blocksize[0] == 6:  # each pose's 6 rows are whole blocks: the pattern stays
+            data = lin.W.data.copy()
+            for w, u, A in self._blocks(state):
+                row_block = w[0] // 6
+                blocks = slice(lin.W.indptr[row_block], lin.W.indptr[row_block + 1])
+                data[blocks, :3, :] += np.einsum("ji,bjk->bik", A, data[blocks, 3:, :])
+            W = sp.bsr_matrix((data, lin.W.indices, lin.W.indptr), shape=lin.W.shape)
+            return NormalEquations(U=U, W=W, V=lin.V, g=Step(g, lin.g.points), blocks=lin.blocks)
+        W = sp.bsr_matrix((T.T @ lin.W.tocsr()).tocsr(), blocksize=(1, 3))
+        blocks = PointBlocks.of(W, lin.V.shape[0], U) if sp.issparse(U) else None
+        return NormalEquations(U=U, W=W, V=lin.V, g=Step(g, lin.g.points), blocks=blocks)
+
+    def retract(self, state: State, step: Step) -> State:
+        """The antenna moves by u exactly: the body origin's translation step is u + R (l - Exp(w) l)."""
+        reduced = step.reduced.copy()
+        lever = self.lever_arm
+        for k in self.keys:
+            u = self.model.position_index[k]
+            turn = Rotation.from_rotvec(reduced[u - 3]).as_matrix()
+            reduced[u] += self.model.rotation(state, k) @ (lever - turn @ lever)
+        return self.model.retract(state, Step(reduced, step.points))

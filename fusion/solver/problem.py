@@ -17,7 +17,8 @@ import numpy as np
 from factors.projection import ProjectionFactors
 
 from ..errors import InvalidProblemError
-from .models import GraphModel, ProjectionModel, ProjectionState, ResidualModel, State
+from ..errors import SingularSystemError
+from .models import GraphModel, LeverArmModel, ProjectionModel, ProjectionState, ResidualModel, State, _skew
 from .normal import Step
 
 log = logging.getLogger(__name__)
@@ -25,6 +26,25 @@ log = logging.getLogger(__name__)
 # The fast path is used only if it reproduces GTSAM's e(x*) to this relative tolerance
 # (it cannot see a body_P_sensor offset, which GTSAM's Python API does not expose).
 _FAST_PATH_RTOL = 1e-9
+
+
+def residual_model(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, fixed: frozenset[int],
+                   fast_path: bool = True) -> tuple[ResidualModel, State]:
+    """The model of e for ``graph`` and x in its representation: the compiled projection factors if
+    every factor is a ``GenericProjectionFactorCal3_S2`` that they reproduce, else GTSAM's own."""
+    if graph.size() == 0:
+        raise InvalidProblemError("the graph is empty: e(x) needs at least one image factor")
+    model = GraphModel(graph, values, fixed)
+    factors = ProjectionFactors.from_graph(graph) if fast_path else None
+    if factors is not None:
+        fast = ProjectionModel(factors, np.unique(factors.pose_keys), np.unique(factors.point_keys), fixed)
+        fast_state = fast.state_from_values(values)
+        e_fast, e_gtsam = fast.error(fast_state), model.error(values)
+        if abs(e_fast - e_gtsam) <= _FAST_PATH_RTOL * max(e_gtsam, 1.0):
+            return fast, fast_state
+        log.warning("projection factors differ from GTSAM's (e %.9g vs %.9g, a body_P_sensor?): "
+                    "using the generic GTSAM path", e_fast, e_gtsam)
+    return model, values
 
 
 class FusionProblem:
@@ -40,53 +60,58 @@ class FusionProblem:
         x_star: gtsam.Values,
         gps: Mapping[int, np.ndarray],
         fixed: frozenset[int] | set[int] = frozenset(),
+        lever_arm: np.ndarray | None = None,
         fast_path: bool = True,
     ) -> None:
-        """``fast_path=False`` keeps GTSAM's generic linearisation even for a graph the compiled
-        path could take (cross-checks, and a user's wish to see GTSAM's own numbers)."""
-        if graph.size() == 0:
-            raise InvalidProblemError("the graph is empty: e(x) needs at least one image factor")
+        """``lever_arm``: the GPS antenna in the body frame of the GPS-keyed variables (m); the GPS
+        then measures t + R l (``models.LeverArmModel``). ``fast_path=False`` keeps GTSAM's generic
+        linearisation even for a graph the compiled path could take (cross-checks)."""
         fixed = frozenset(int(k) for k in fixed)
-        model: ResidualModel = GraphModel(graph, x_star, fixed)
-        state: State = x_star
-        factors = ProjectionFactors.from_graph(graph) if fast_path else None
-        if factors is not None:
-            fast = ProjectionModel(factors, np.unique(factors.pose_keys), np.unique(factors.point_keys), fixed)
-            fast_state = fast.state_from_values(x_star)
-            e_fast, e_gtsam = fast.error(fast_state), model.error(x_star)
-            if abs(e_fast - e_gtsam) <= _FAST_PATH_RTOL * max(e_gtsam, 1.0):
-                model, state = fast, fast_state
-            else:
-                log.warning("projection factors differ from GTSAM's (e %.9g vs %.9g, a body_P_sensor?): "
-                            "using the generic GTSAM path", e_fast, e_gtsam)
-        self._setup(model, state, gps, fixed)
+        model, state = residual_model(graph, x_star, fixed, fast_path)
+        self._setup(model, state, gps, fixed, lever_arm)
         self.__dict__["graph"] = graph
         self.__dict__["x_star_values"] = x_star
 
     @classmethod
-    def from_model(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray]) -> "FusionProblem":
+    def from_model(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
+                   lever_arm: np.ndarray | None = None) -> "FusionProblem":
         """The same problem over arrays: a ``ProjectionModel`` (which holds the fixed keys) and x* as
         a ``ProjectionState``; no GTSAM object is built (``graph`` and ``x_star_values`` on demand).
         This is how the sequence pipeline builds one problem per keyframe."""
         if len(model.factors) == 0:
             raise InvalidProblemError("no image factors: e(x) needs at least one")
         problem = cls.__new__(cls)
-        problem._setup(model, x_star, gps, model.fixed)
+        problem._setup(model, x_star, gps, model.fixed, lever_arm)
         return problem
 
-    def _setup(self, model: ResidualModel, x_star: State, gps: Mapping[int, np.ndarray], fixed: frozenset[int]) -> None:
+    def _setup(self, model: ResidualModel, x_star: State, gps: Mapping[int, np.ndarray], fixed: frozenset[int],
+               lever_arm: np.ndarray | None) -> None:
         if not gps:
             raise InvalidProblemError("no GPS position given")
-        self.model, self.x_star, self.fixed = model, x_star, fixed
-        self.gps = {int(k): np.asarray(v, float).reshape(3) for k, v in gps.items()}
-        for k, xyz in self.gps.items():
-            name = gtsam.DefaultKeyFormatter(k)
-            if k in fixed:
+        self.gps = {}
+        for k, v in gps.items():
+            xyz = np.asarray(v, float).ravel()
+            name = gtsam.DefaultKeyFormatter(int(k))
+            if xyz.shape != (3,) or not np.all(np.isfinite(xyz)):
+                raise InvalidProblemError(f"GPS position of {name} is not finite, or not 3 numbers: {v!r}")
+            if int(k) in fixed:
                 raise InvalidProblemError(f"GPS key {name} is fixed: its position cannot move")
-            if k not in model.position_index:
-                raise InvalidProblemError(f"GPS key {name} is not a pose of the graph")
-            if not np.all(np.isfinite(xyz)):
-                raise InvalidProblemError(f"GPS position of {name} is not finite: {xyz}")
+            if int(k) not in model.position_index:
+                raise InvalidProblemError(f"GPS key {name} is not a variable with a position (Pose3, "
+                                          "PinholeCamera*, NavState) among the graph's unknowns")
+            self.gps[int(k)] = xyz
+        if lever_arm is not None:
+            try:
+                lever = np.asarray(lever_arm, float).ravel()
+            except (TypeError, ValueError):
+                lever = np.zeros(0)
+            if lever.shape != (3,) or not np.all(np.isfinite(lever)):
+                raise InvalidProblemError(f"the lever arm must be 3 finite numbers (m, body frame), got {lever_arm!r}")
+            model = LeverArmModel(model, lever, set(self.gps))
+        self.model, self.x_star, self.fixed = model, x_star, fixed
+        self.lever_arm = None if lever_arm is None else model.lever_arm
+        for k in self.gps:
+            name = gtsam.DefaultKeyFormatter(k)
             if not np.all(np.isfinite(model.position(x_star, k))):
                 raise InvalidProblemError(f"position of {name} in x* is not finite")
         self.x1_index = np.concatenate([model.position_index[k] for k in self.gps])
@@ -182,3 +207,45 @@ class FusionResult:
 
     def position(self, key: int) -> np.ndarray:
         return np.array(self._model.position(self.x, key))
+
+    def covariance(self, key: int) -> np.ndarray:
+        """The marginal covariance of variable ``key`` at the result under the image error: the
+        inverse of the Gauss-Newton information J^T J of the whitened residuals (= 2 H^-1), the fixed
+        keys constant; 6 x 6 for a pose in the project's chart (rotation, then world translation),
+        3 x 3 for a point, the variable's own dimension otherwise."""
+        return marginal_covariance(self._model, self.x, key)
+
+
+def marginal_covariance(model: ResidualModel, x: State, key: int) -> np.ndarray:
+    """2 H^-1 restricted to ``key`` (H = 2 J^T J at x), through the Schur complement: the reduced
+    system solved for the variable's unit vectors (a pose), or a point's column of H^-1 by
+    elimination and back substitution."""
+    key = int(key)
+    name = gtsam.DefaultKeyFormatter(key)
+    if key in model.fixed:
+        raise InvalidProblemError(f"{name} is fixed (held constant): it has no covariance")
+    where = model.index_of(key)
+    if where is None:
+        raise InvalidProblemError(f"{name} is not a variable of the problem")
+    kind, index = where
+    lin = model.linearize(x)
+    zero = Step.zeros_like(lin.g)
+    d = len(index) if kind == "reduced" else 3
+    rhs = Step(np.zeros((len(lin.g.reduced), d)), np.zeros(lin.g.points.shape + (d,)))
+    if kind == "reduced":
+        rhs.reduced[index, np.arange(d)] = 1.0
+    else:
+        rhs.points[index[0], np.arange(d), np.arange(d)] = 1.0
+    try:
+        column = lin.solve(zero, rhs)
+    except SingularSystemError as exc:
+        raise SingularSystemError(f"the information of {name} is singular ({exc}): no covariance") from None
+    block = column.reduced[index] if kind == "reduced" else column.points[index[0], :, :]
+    covariance = 2.0 * 0.5 * (block + block.T)
+    if not np.all(np.isfinite(covariance)) or np.any(np.linalg.eigvalsh(covariance) <= 0):
+        raise SingularSystemError(f"the information of {name} is singular: no covariance")
+    if isinstance(model, LeverArmModel) and key in model.keys:
+        T = np.eye(d)
+        T[3:6, :3] = model.rotation(x, key) @ _skew(model.lever_arm)  # antenna chart -> the project's
+        covariance = T @ covariance @ T.T
+    return covariance

@@ -13,6 +13,7 @@ x*, the minimiser of e, and accept an output only if e(x) < e_t = e_t_ratio * e(
 from __future__ import annotations
 
 import logging
+from collections.abc import Generator
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -20,10 +21,13 @@ import numpy as np
 
 from ..errors import SingularSystemError
 from .costs import Barrier, PositionConstraint, SquaredGPSDistance
-from .lm import SLOW_CONVERGENCE, levenberg_marquardt
+from .lm import SLOW_CONVERGENCE, lm_iterations, run_to_end
 from .models import State
 from .normal import NormalEquations, Step
 from .problem import FusionProblem, FusionResult, IterationRecord
+
+# A strategy's loop: yields (record, x) after every iteration, returns the FusionResult.
+Iterations = Generator[tuple[IterationRecord, State], None, FusionResult]
 
 log = logging.getLogger(__name__)
 
@@ -48,16 +52,20 @@ class Strategy:
             raise ValueError("need max_iterations >= 0, lambda_init > 0 and lambda_factor > 1")
 
     def refine(self, problem: FusionProblem) -> FusionResult:
+        """The fusion BA from x* to its end (``FusionOptimizer`` runs it one iteration at a time)."""
+        return run_to_end(self.iterations(problem))
+
+    def iterations(self, problem: FusionProblem) -> Iterations:
         e_t = self.e_t_ratio * problem.e_star
         c_star = problem.c()
         if e_t <= problem.e_star:  # Sec. 5.1: e_t = e(x*) means GPS ignored
             return _unchanged(self.name, problem, e_t, "e_t <= e(x*): GPS ignored (Sec. 5.1)")
         if not np.any(c_star):
             return _unchanged(self.name, problem, e_t, "cameras already at their GPS positions")
-        return self._refine(problem, e_t, c_star)
+        return (yield from self._iterations(problem, e_t, c_star))
 
-    def _refine(self, problem: FusionProblem, e_t: float, c_star: np.ndarray) -> FusionResult:
-        raise NotImplementedError
+    def _iterations(self, problem: FusionProblem, e_t: float, c_star: np.ndarray) -> Iterations:
+        raise NotImplementedError(f"{type(self).__name__} is not a fusion strategy; use UBA, IBA or EBA")
 
 
 def _unchanged(name: str, problem: FusionProblem, e_t: float, reason: str, iterations: int = 0,
@@ -98,7 +106,7 @@ class UBA(Strategy):
     name: ClassVar[str] = "uba"
     weight_parameter: ClassVar[str] = "beta_scale"
 
-    def _refine(self, problem, e_t, c_star):
+    def _iterations(self, problem, e_t, c_star):
         gps = SquaredGPSDistance(self.beta_scale * problem.e_star / float(c_star @ c_star))
 
         def cost(e, c):
@@ -110,7 +118,7 @@ class UBA(Strategy):
             damping = lin.diagonal() * lam + gps_diag * (1.0 + lam)
             return lin.solve(damping, -(lin.g + _on_x1(problem, lin, gps.gradient(c))))
 
-        x, e, iterations, trace = levenberg_marquardt(
+        x, e, iterations, trace = yield from lm_iterations(
             problem.model, problem.x_star, problem.c_of, cost, step,
             self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease)
         if not any(r.accepted for r in trace):
@@ -133,7 +141,7 @@ class IBA(Strategy):
     name: ClassVar[str] = "iba"
     weight_parameter: ClassVar[str] = "gamma_scale"
 
-    def _refine(self, problem, e_t, c_star):
+    def _iterations(self, problem, e_t, c_star):
         barrier = Barrier(self.gamma_scale * (e_t - problem.e_star) * float(c_star @ c_star) / 10.0, e_t)
         distance = SquaredGPSDistance(1.0)  # ||c||^2
 
@@ -143,7 +151,7 @@ class IBA(Strategy):
         def step(lin, lam, e, c):
             return iba_step(problem, lin, barrier, lam, e, c)
 
-        x, e, iterations, trace = levenberg_marquardt(
+        x, e, iterations, trace = yield from lm_iterations(
             problem.model, problem.x_star, problem.c_of, cost, step,
             self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease)
         if not any(r.accepted for r in trace):
@@ -179,14 +187,14 @@ class EBA(Strategy):
     tries: int = 10
     name: ClassVar[str] = "eba"
 
-    def _refine(self, problem, e_t, c_star):
-        return eba(problem, e_t, self.max_iterations, self.lambda_init, self.lambda_factor, self.tries,
-                   self.min_decrease)
+    def _iterations(self, problem, e_t, c_star):
+        return (yield from eba_iterations(problem, e_t, self.max_iterations, self.lambda_init, self.lambda_factor,
+                                          self.tries, self.min_decrease))
 
 
-def eba(problem: FusionProblem, e_t: float, max_iterations: int, lambda_init: float,
-        lambda_factor: float, tries: int, min_decrease: float = SLOW_CONVERGENCE) -> FusionResult:
-    """The EBA listing of Sec. 4.2."""
+def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lambda_init: float,
+                   lambda_factor: float, tries: int, min_decrease: float = SLOW_CONVERGENCE) -> Iterations:
+    """The EBA listing of Sec. 4.2; yields (record, x) after every E- or U-iteration."""
     model, x1 = problem.model, problem.x1_index
     x = problem.x_star
     err = problem.e_star  # err = e(x)
@@ -206,6 +214,7 @@ def eba(problem: FusionProblem, e_t: float, max_iterations: int, lambda_init: fl
         except SingularSystemError:
             trace.append(IterationRecord("U", False, err, err, lam, alpha, None))
             lam *= lambda_factor
+            yield trace[-1], x
             continue
         delta_a = solution.column(0)
         delta_b = Step(solution.reduced[:, 1:], solution.points[:, :, 1:])
@@ -230,6 +239,7 @@ def eba(problem: FusionProblem, e_t: float, max_iterations: int, lambda_init: fl
                 x, err, lin = candidate, err_try, None
                 c_alpha_norm = float(np.linalg.norm(constraint(problem.c_of(x), alpha)))
                 trace.append(IterationRecord("E", True, err, err, lam, alpha, c_alpha_norm))
+                yield trace[-1], x
                 continue
 
         # U-iteration: try to decrease e without decreasing alpha
@@ -239,6 +249,7 @@ def eba(problem: FusionProblem, e_t: float, max_iterations: int, lambda_init: fl
             x = candidate
             c_alpha_norm = float(np.linalg.norm(constraint(problem.c_of(x), alpha)))
             trace.append(IterationRecord("U", True, err_try, err_try, lam, alpha, c_alpha_norm))
+            yield trace[-1], x
             if alpha == 0 and (1.0 - min_decrease) * err < err_try:
                 err = err_try
                 break
@@ -247,6 +258,7 @@ def eba(problem: FusionProblem, e_t: float, max_iterations: int, lambda_init: fl
         else:
             trace.append(IterationRecord("U", False, err, err, lam, alpha, None))
             lam *= lambda_factor
+            yield trace[-1], x
 
     if not any(r.accepted for r in trace):
         return _unchanged("eba", problem, e_t, "no E- or U-iteration succeeded", it, trace, alpha=1.0)
