@@ -109,8 +109,11 @@ def cmd_run(args) -> None:
         raise InputError(f"--registration-distance must be positive, got {args.registration_distance}")
     if not args.refit_distance >= 0:
         raise InputError(f"--refit-distance must be 0 (never) or positive, got {args.refit_distance}")
+    if args.lever_arm is not None and not all(np.isfinite(args.lever_arm)):
+        raise InputError(f"--lever-arm must be 3 finite numbers (m, camera frame), got {args.lever_arm}")
     spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed,
-                   registration_distance=args.registration_distance, refit_distance=args.refit_distance)
+                   registration_distance=args.registration_distance, refit_distance=args.refit_distance,
+                   lever_arm=None if args.lever_arm is None else tuple(args.lever_arm))
     if args.images is not None:
         scenario, fps = _image_scenario(args)
     else:
@@ -307,6 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--refit-distance", type=float, default=PipelineConfig.refit_distance,
                      help="m of GPS travel from t0 at which the registration's heading and scale are refit "
                           "to all GPS so far (default %(default)g; 0: never)")
+    run.add_argument("--lever-arm", type=float, nargs=3, metavar=("LX", "LY", "LZ"),
+                     help="the GPS antenna in the camera frame (m; x right, y down, z forward): the GPS "
+                          "measures t + R l")
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
 

@@ -56,6 +56,8 @@ class RunSpec:
     registration_distance: float = PipelineConfig.registration_distance  # m of GPS between t0 and t1
     refit_distance: float = PipelineConfig.refit_distance  # m of GPS when the registration is refit (0: never)
     gps_sigma_scale: float = 1.0  # the baselines' GPS sigma: the GPS model's stationary error times this
+    lever_arm: tuple[float, float, float] | None = None  # the GPS antenna in the camera frame (m)
+    uncertainty: bool = True  # keyframes.csv's sigma_h_m (6-8 ms per keyframe; changes no result)
 
     @property
     def name(self) -> str:
@@ -65,13 +67,19 @@ class RunSpec:
             else f"_r{self.registration_distance:g}"
         refit = "" if self.refit_distance == PipelineConfig.refit_distance else f"_rf{self.refit_distance:g}"
         sigma = "" if self.gps_sigma_scale == 1.0 else f"_s{self.gps_sigma_scale:g}"
-        return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}"
+        lever = "" if self.lever_arm is None else "_la" + "_".join(f"{v:g}" for v in self.lever_arm)
+        return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}"
 
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
     calibration = scenario.calibration
     config = PipelineConfig(k=spec.k, registration_distance=spec.registration_distance,
-                            refit_distance=spec.refit_distance)
+                            refit_distance=spec.refit_distance,
+                            lever_arm=None if spec.lever_arm is None else tuple(spec.lever_arm),
+                            uncertainty=spec.uncertainty)
+    if spec.lever_arm is not None and spec.method not in ("sfm", *FUSION_METHODS):
+        raise InputError(f"--lever-arm is for the fusion pipeline (sfm, {', '.join(FUSION_METHODS)}), "
+                         f"not {spec.method}")
     if spec.method == "sfm":
         return FusionPipeline(calibration, None, config, seed=spec.seed)
     if spec.method == "gps":

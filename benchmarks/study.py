@@ -57,6 +57,7 @@ class Drive:
 
     config: str = ""
     trajectory: str = ""
+    duration: float = 0.0  # s of the trajectory driven (0: all of it)
     description: str = ""
 
 
@@ -147,10 +148,11 @@ def worlds(config: StudyConfig) -> list[World]:
 
 
 def specs(config: StudyConfig) -> list[RunSpec]:
-    """Every method at the first k; the fusion BAs and sfm (the image reference) at the others."""
-    out = [RunSpec(m, config.k[0]) for m in config.methods]
+    """Every method at the first k; the fusion BAs and sfm (the image reference) at the others. The
+    study needs no per-keyframe uncertainty (it changes no result and costs 6-8 ms per keyframe)."""
+    out = [RunSpec(m, config.k[0], uncertainty=False) for m in config.methods]
     for k in config.k[1:]:
-        out += [RunSpec(m, k) for m in config.methods if m in (*FUSION_METHODS, "sfm")]
+        out += [RunSpec(m, k, uncertainty=False) for m in config.methods if m in (*FUSION_METHODS, "sfm")]
     return out
 
 
@@ -161,7 +163,7 @@ def sweep_specs(config: StudyConfig) -> list[tuple[World, RunSpec]]:
         if drive not in config.drive:
             raise InputError(f"study: unknown sweep drive {drive!r}")
         for seed in range(1, config.sweep_seeds + 1):
-            out += [(World(drive, seed), RunSpec(m, config.k[0], gps_sigma_scale=s))
+            out += [(World(drive, seed), RunSpec(m, config.k[0], gps_sigma_scale=s, uncertainty=False))
                     for m in config.methods if m in BASELINES for s in config.sigma_sweep]
     return out
 
@@ -182,6 +184,8 @@ def simulate_world(drive: dict, seed: int, directory: str, data: str | None) -> 
     trajectory = None
     if spec.trajectory:
         trajectory = read_kitti_poses(data_root(Path(data) if data else None) / spec.trajectory)
+        if spec.duration > 0:
+            trajectory = trajectory.at(trajectory.t[trajectory.t <= trajectory.t[0] + spec.duration])
     target = Path(directory)
     tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)

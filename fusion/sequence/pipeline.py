@@ -24,7 +24,7 @@ from factors.projection import Calibration
 
 from ..errors import FusionError
 from ..solver.lm import bundle_adjust
-from ..solver.problem import FusionProblem
+from ..solver.problem import FusionProblem, marginal_covariance
 from ..solver.strategies import Strategy
 from .registration import RegistrationError, Similarity, fit_heading_scale, register
 from .sfm import IncrementalSfM, SfMConfig, SfMFailure, SfMMap
@@ -77,6 +77,7 @@ class KeyframeReport:
     accepted: bool = False
     iterations: int = 0
     gps_distance: float = float("nan")  # ||c(x*)||: SfM prediction to GPS before fusion (m)
+    sigma_h: float = float("nan")  # 1-sigma horizontal position uncertainty under the image error (m)
     seconds: float = 0.0
     stages: dict[str, float] = field(default_factory=dict)  # seconds per stage
 
@@ -118,6 +119,8 @@ class PipelineConfig:
     reregister_after_restart: bool = True  # a map rebuilt after a loss is registered again (Sec. 5.1)
     divergence_distance: float = 30.0  # m: GPS and fused SfM this far apart ...
     divergence_time: float = 10.0  # s: ... for this long: the map is broken, rebuilt and registered again
+    lever_arm: tuple[float, float, float] | None = None  # the GPS antenna in the camera frame (m): t + R l
+    uncertainty: bool = True  # each keyframe's position covariance in its window (keyframes.csv sigma_h_m)
     sfm: SfMConfig = SfMConfig()
 
 
@@ -331,6 +334,7 @@ class FusionPipeline:
         n_obs = len(window.factors)
         if self.strategy is None:  # SfM alone: the window's image error, nothing optimised
             report.rms = float(np.sqrt(window.model.error(window.state) / n_obs))
+            self._uncertainty(report, window.model, window.state, j)
             return
         x_star, e_star, _ = bundle_adjust(window.model, window.state, 1)  # x*: one LBA iteration
         sfm.write_back(window, x_star)
@@ -340,7 +344,8 @@ class FusionPipeline:
             report.status = KeyframeStatus.NO_GPS
             return
         newest = window.row(j)
-        offset = gps - x_star.t[newest]  # c(x*), GPS minus the SfM prediction
+        antenna = x_star.t[newest] if cfg.lever_arm is None else x_star.t[newest] + x_star.R[newest] @ cfg.lever_arm
+        offset = gps - antenna  # c(x*), GPS minus the SfM prediction
         report.gps_distance = float(np.linalg.norm(offset))
         keyframe_time = sfm.times[j]
         if self._diverged(keyframe_time, report.gps_distance):
@@ -358,7 +363,7 @@ class FusionPipeline:
             return
         pull = np.zeros(3)
         try:
-            problem = FusionProblem.from_model(window.model, x_star, {int(X(j)): gps})
+            problem = FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, lever_arm=cfg.lever_arm)
             result = self.strategy.refine(problem)
         except FusionError as exc:
             log.warning("keyframe %d: fusion failed: %s", j, exc)
@@ -373,6 +378,19 @@ class FusionPipeline:
             pull = result.x.t[newest] - x_star.t[newest]
             sfm.write_back(window, result.x)
         self.gate.record(keyframe_time, offset, pull)
+        self._uncertainty(report, window.model, result.x, j)
+
+    def _uncertainty(self, report: KeyframeReport, model, x, j: int) -> None:
+        """The newest keyframe's horizontal 1-sigma (the major semi-axis of its position covariance
+        under the image error, 1 px; relative to the window's fixed older keyframes)."""
+        if not self.config.uncertainty:
+            return
+        try:
+            covariance = marginal_covariance(model, x, int(X(j)))
+        except FusionError as exc:
+            log.info("keyframe %d: no position uncertainty: %s", j, exc)
+            return
+        report.sigma_h = float(np.sqrt(np.linalg.eigvalsh(covariance[3:5, 3:5]).max()))
 
 
 class GPSOnly:

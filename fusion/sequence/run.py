@@ -97,6 +97,7 @@ class SequenceResult:
             "status": [str(x.status) for x in r], "pose_predicted": [x.pose_predicted for x in r],
             "rms_px": [x.rms for x in r], "alpha": [x.alpha for x in r], "accepted": [x.accepted for x in r],
             "iterations": [x.iterations for x in r], "gps_distance_m": [x.gps_distance for x in r],
+            "sigma_h_m": [x.sigma_h for x in r],
             "seconds": [x.seconds for x in r],
             **{f"{stage}_s": [x.stages.get(stage, 0.0) for x in r] for stage in STAGES},
         })

@@ -1,0 +1,36 @@
+"""GenericProjectionFactorCal3_S2 (the compiled fast path): GTSAM's SFMExample scene, eight cameras on
+a circle around a cube of landmarks, the newest camera pulled to a GPS 1 m off.
+
+    python examples/projection.py
+"""
+
+import gtsam
+import numpy as np
+from gtsam.examples import SFMdata
+from gtsam.symbol_shorthand import L, X
+
+from common import fuse, perturbed
+
+
+def main() -> None:
+    rng = np.random.default_rng(0)
+    K = gtsam.Cal3_S2(50.0, 50.0, 0.0, 50.0, 50.0)
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    points, poses = SFMdata.createPoints(), SFMdata.createPoses()
+    graph, truth = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for i, pose in enumerate(poses):
+        truth.insert(X(i), pose)
+        camera = gtsam.PinholeCameraCal3_S2(pose, K)
+        for j, point in enumerate(points):
+            uv = camera.project(point) + rng.normal(0.0, 1.0, 2)
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, X(i), L(j), K))
+    for j, point in enumerate(points):
+        truth.insert(L(j), point)
+    fixed = {X(0), X(1)}  # the gauge, scale included
+    start = perturbed(truth, rng, [X(i) for i in range(2, len(poses))] + [L(j) for j in range(len(points))])
+    newest = X(len(poses) - 1)
+    fuse("projection factors", graph, start, fixed, newest, poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+
+
+if __name__ == "__main__":
+    main()

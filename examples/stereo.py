@@ -1,0 +1,33 @@
+"""GenericStereoFactor3D (a stereo rig: metric, so one fixed camera is the whole gauge).
+
+    python examples/stereo.py
+"""
+
+import gtsam
+import numpy as np
+from gtsam.examples import SFMdata
+from gtsam.symbol_shorthand import L, X
+
+from common import fuse, perturbed
+
+
+def main() -> None:
+    rng = np.random.default_rng(2)
+    K = gtsam.Cal3_S2Stereo(50.0, 50.0, 0.0, 50.0, 50.0, 0.5)
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+    points, poses = SFMdata.createPoints(), SFMdata.createPoses()
+    graph, truth = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for i, pose in enumerate(poses):
+        truth.insert(X(i), pose)
+        camera = gtsam.StereoCamera(pose, K)
+        for j, point in enumerate(points):
+            uvw = camera.project(point).vector() + rng.normal(0.0, 1.0, 3)
+            graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(*uvw), noise, X(i), L(j), K))
+    for j, point in enumerate(points):
+        truth.insert(L(j), point)
+    start = perturbed(truth, rng, [X(i) for i in range(1, len(poses))] + [L(j) for j in range(len(points))])
+    fuse("stereo factors", graph, start, {X(0)}, X(len(poses) - 1), poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+
+
+if __name__ == "__main__":
+    main()
