@@ -125,6 +125,7 @@ def test_local_ba_never_increases_e(drive):
     assert all(b <= a for a, b in zip(errors, errors[1:]))
 
 
+@pytest.mark.slow
 def test_every_method_end_to_end(runs, drive):
     n = drive.measurements.n_keyframes
     for method, (summary, out) in runs.items():
@@ -137,6 +138,7 @@ def test_every_method_end_to_end(runs, drive):
         assert summary["failures"] == 0, (method, summary["statuses"])
 
 
+@pytest.mark.slow
 def test_fusion_beats_sfm_and_stays_near_gps(runs):
     sfm = runs["sfm"][0]["location_error_gt_m"]["mean"]
     gps = runs["gps"][0]["location_error_gt_m"]["mean"]
@@ -146,6 +148,7 @@ def test_fusion_beats_sfm_and_stays_near_gps(runs):
         assert summary["location_error_gt_m"]["mean"] < 3.0 * gps + 3.0, method
 
 
+@pytest.mark.slow
 def test_image_error_of_fusion_stays_near_sfm(runs):
     """Sec. 5.2: the ratio e_method / e_sfm per keyframe stays close to 1 (e < e_t = 1.05^2 e(x*))."""
     sfm = pd.read_csv(runs["sfm"][1] / "keyframes.csv")["rms_px"]
@@ -154,6 +157,7 @@ def test_image_error_of_fusion_stays_near_sfm(runs):
         assert len(ratio) > 10 and ratio.mean() < 1.2, method
 
 
+@pytest.mark.slow
 def test_eba_statuses_and_alpha(runs):
     rows = pd.read_csv(runs["eba"][1] / "keyframes.csv")
     fused = rows[rows.status == "fused"]
@@ -161,6 +165,7 @@ def test_eba_statuses_and_alpha(runs):
     assert fused["alpha"].between(0.0, 1.0).all()
 
 
+@pytest.mark.slow
 def test_registration_waits_for_the_chosen_gps_distance(drive, runs, tmp_path):
     """t1 of the registration (Sec. 5.1) is the first keyframe whose GPS is farther than
     ``registration_distance`` from the first one; fusion starts there."""
