@@ -2,8 +2,8 @@
 
 A task is a top-level function and its arguments (both picklable). ``execute`` runs them serially
 (``jobs=1``), in a process pool, or on the Dask scheduler at ``dask_scheduler``, and calls
-``on_done(label, result)`` as each one finishes, in the order they finish. Resuming is the caller's:
-a task whose output exists is simply not given again.
+``on_done(label, result)`` as each one finishes, in the order they finish; it may return tasks that
+depend on the one just done. Resuming is the caller's: a task whose output exists is not given again.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -27,24 +27,38 @@ class Task:
 
 
 def execute(tasks: Sequence[Task], jobs: int, dask_scheduler: str | None,
-            on_done: Callable[[str, Any], None]) -> None:
+            on_done: Callable[[str, Any], Sequence[Task] | None]) -> None:
+    """Run ``tasks``; ``on_done(label, result)`` as each finishes may return further tasks (a world's
+    runs once the world is simulated), which join the queue at once."""
     if not tasks:
         return
     if dask_scheduler:
         from dask.distributed import Client, as_completed as dask_completed
 
         with Client(dask_scheduler) as client:
-            futures = {client.submit(t.function, *t.args, pure=False, key=f"gpsfusion-{t.label}"): t for t in tasks}
-            for future in dask_completed(futures):
-                on_done(futures[future].label, future.result())
+            def submit(t: Task):
+                return client.submit(t.function, *t.args, pure=False, key=f"gpsfusion-{t.label}")
+
+            futures = {submit(t): t for t in tasks}
+            pending = dask_completed(list(futures))
+            for future in pending:
+                for follow in on_done(futures.pop(future).label, future.result()) or ():
+                    new = submit(follow)
+                    futures[new] = follow
+                    pending.add(new)
     elif jobs <= 1:
-        for t in tasks:
-            on_done(t.label, t.function(*t.args))
+        queue = list(tasks)
+        while queue:
+            t = queue.pop(0)
+            queue.extend(on_done(t.label, t.function(*t.args)) or ())
     else:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             futures = {pool.submit(t.function, *t.args): t for t in tasks}
-            for future in as_completed(futures):
-                on_done(futures[future].label, future.result())
+            while futures:
+                done, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for future in done:
+                    for follow in on_done(futures.pop(future).label, future.result()) or ():
+                        futures[pool.submit(follow.function, *follow.args)] = follow
 
 
 def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
@@ -94,4 +108,36 @@ def run_jobs(runs: Sequence[RunJob], jobs: int, dask_scheduler: str | None,
             progress(len(done))
 
     execute([r.task(name) for name, r in by_label.items()], jobs, dask_scheduler, finished)
+    return done
+
+
+def run_after(prerequisites: Sequence[Task], runs: Sequence[RunJob], needs: Callable[[RunJob], str], jobs: int,
+              dask_scheduler: str | None, report: Callable[[str], None] = print,
+              progress: Callable[[int], None] | None = None,
+              label: Callable[[RunJob], str] = lambda r: r.spec.name) -> dict[Path, dict]:
+    """As ``run_jobs``, each run waiting for the prerequisite task labelled ``needs(run)`` (a world to
+    simulate) only, not for all of them."""
+    todo = [r for r in runs if not r.summary_path.exists()]
+    done = {r.out_dir: json.loads(r.summary_path.read_text()) for r in runs if r not in todo}
+    if done:
+        report(f"{len(done)} run(s) already complete, {len(todo)} to go")
+    waiting: dict[str, list[RunJob]] = {}
+    labels = {t.label for t in prerequisites}
+    ready = []
+    for r in todo:
+        (waiting.setdefault(needs(r), []) if needs(r) in labels else ready).append(r)
+    by_label = {label(r): r for r in todo}
+    t0 = time.perf_counter()
+
+    def finished(name: str, result: Any) -> list[Task]:
+        if name in labels:
+            report(f"{name} ready ({time.perf_counter() - t0:.0f} s)")
+            return [r.task(label(r)) for r in waiting.pop(name, [])]
+        done[by_label[name].out_dir] = result
+        report(f"[{len(done)}/{len(runs)}] {name} done ({time.perf_counter() - t0:.0f} s)")
+        if progress is not None:
+            progress(len(done))
+        return []
+
+    execute(list(prerequisites) + [r.task(label(r)) for r in ready], jobs, dask_scheduler, finished)
     return done

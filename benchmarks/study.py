@@ -39,7 +39,7 @@ from fusion import InputError
 from fusion.sequence.scenario import read_scenario, write_scenario
 
 from .config import dataclass_from_dict, list_of, load_toml
-from .parallel import RunJob, Task, execute, run_jobs
+from .parallel import RunJob, Task, run_after
 from .runner import BASELINES, FUSION_METHODS, METHODS, RunSpec, atomic_write, versions
 
 log = logging.getLogger(__name__)
@@ -144,7 +144,8 @@ class World:
 
 
 def worlds(config: StudyConfig) -> list[World]:
-    return [World(d, s) for d in config.drives for s in range(1, config.seeds + 1)]
+    """Seed by seed, every drive within a seed: an interrupted study has whole seeds done."""
+    return [World(d, s) for s in range(1, config.seeds + 1) for d in config.drives]
 
 
 def specs(config: StudyConfig) -> list[RunSpec]:
@@ -204,20 +205,20 @@ def study(out: Path, config: StudyConfig, jobs: int, dask_scheduler: str | None,
     (out / "worlds").mkdir(parents=True, exist_ok=True)
     all_worlds = worlds(config)
     sweep = sweep_specs(config) if config.sigma_sweep else []
-    needed = sorted({w for w in all_worlds} | {w for w, _ in sweep}, key=lambda w: (w.drive, w.seed))
+    needed = all_worlds + sorted({w for w, _ in sweep} - set(all_worlds), key=lambda w: (w.seed, w.drive))
     missing = [w for w in needed if not (out / "worlds" / w.name / "scenario.json").exists()]
     if missing:
-        report(f"simulating {len(missing)} world(s) into {out / 'worlds'}/")
-        tasks = [Task(simulate_world, (vars(config.drive[w.drive]), w.seed, str(out / "worlds" / w.name),
-                                       str(data) if data else None), w.name) for w in missing]
-        execute(tasks, jobs, dask_scheduler, lambda name, _: report(f"world {name} simulated"))
+        report(f"simulating {len(missing)} world(s) into {out / 'worlds'}/ (each world's runs start once it is ready)")
+    simulations = [Task(simulate_world, (vars(config.drive[w.drive]), w.seed, str(out / "worlds" / w.name),
+                                         str(data) if data else None), w.name) for w in missing]
     runs = [RunJob(spec, out / "worlds" / w.name, out / "runs" / w.name / spec.name)
             for w in all_worlds for spec in specs(config)]
     runs += [RunJob(spec, out / "worlds" / w.name, out / "runs" / w.name / spec.name) for w, spec in sweep]
     report(f"{len(runs)} runs over {len(needed)} worlds ({', '.join(config.drives)}; seeds 1-{config.seeds})")
-    summaries = run_jobs(runs, jobs, dask_scheduler, report if progress is None else (lambda line: None),
-                         progress=None if progress is None else (lambda n: progress(n, len(runs))),
-                         label=lambda r: f"{r.scenario_dir.name}/{r.spec.name}")
+    summaries = run_after(simulations, runs, lambda r: r.scenario_dir.name, jobs, dask_scheduler,
+                          report if progress is None else (lambda line: None),
+                          progress=None if progress is None else (lambda n: progress(n, len(runs))),
+                          label=lambda r: f"{r.scenario_dir.name}/{r.spec.name}")
     report("runs complete: writing the tables and the report")
     rows = study_rows(out, config, all_worlds, summaries)
     written = write_tables(out, config, rows, sweep_rows(out, sweep, summaries), t0)

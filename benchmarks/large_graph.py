@@ -1,0 +1,74 @@
+"""A large graph through the strategies' sparse path, against GTSAM's LM on the same graph.
+
+    python -m benchmarks.large_graph [--k 1000] [--matches 60] [--repeats 3]
+
+A straight-street window of k keyframes (benchmarks/window.py) has a banded reduced camera system
+(tracks of at most 5 views): above DENSE_LIMIT reduced unknowns the strategies keep it sparse and
+factorise it as a band. Prints the time of each strategy's refine and of
+``gtsam.LevenbergMarquardtOptimizer`` (4 iterations, the paper's damping, UBA's cost) and each one's
+peak memory (the resident set of a process of its own), measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import resource
+import time
+
+import numpy as np
+
+from . import program
+from .window import make_window
+from .window_speed import gtsam_uba_optimizer
+
+
+def _measure(name: str, k: int, matches: int, repeats: int, queue) -> None:
+    from fusion import EBA, IBA, UBA
+
+    window = make_window(np.random.default_rng(2011), k=k, matches=matches)
+    problem = window.problem
+    if name == "gtsam":
+        beta = UBA().refine(problem).beta
+        run = gtsam_uba_optimizer(problem, beta, 4)
+    else:
+        strategy = {"uba": UBA(), "iba": IBA(), "eba": EBA()}[name]
+        run = lambda: strategy.refine(problem)  # noqa: E731
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    queue.put((float(np.median(times)), before / 1024, peak / 1024, len(problem.model.factors)
+               if hasattr(problem.model, "factors") else None, problem.model.linearize(problem.x_star).sparse))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--k", type=int, default=1000)
+    parser.add_argument("--matches", type=int, default=60)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    program.start()
+    context = multiprocessing.get_context("fork")
+    rows = {}
+    for name in ("uba", "iba", "eba", "gtsam"):
+        queue = context.Queue()
+        child = context.Process(target=_measure, args=(name, args.k, args.matches, args.repeats, queue))
+        child.start()
+        rows[name] = queue.get()
+        child.join()
+    observations, sparse = rows["uba"][3], rows["uba"][4]
+    print(f"graph: {args.k} free keyframes + 3 fixed, {observations} observations; reduced system "
+          f"{'sparse (banded Cholesky)' if sparse else 'dense'}")
+    print(f"{'method':<28}{'median s':>10}{'vs GTSAM LM':>14}{'peak MB':>10}")
+    t_gtsam = rows["gtsam"][0]
+    for name, (t, _, peak, _, _) in rows.items():
+        label = "gtsam LM (4 it., UBA cost)" if name == "gtsam" else f"{name}.refine"
+        print(f"{label:<28}{t:>10.3f}{t_gtsam / t:>13.1f}x{peak:>10.0f}")
+
+
+if __name__ == "__main__":
+    main()
