@@ -74,6 +74,9 @@ class EKFEstimator:
     def final_map(self) -> None:
         return None  # a filter of positions: no points
 
+    def finish(self) -> None:
+        pass  # no final pass
+
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t0 = time.perf_counter()
         report = self.front.add_keyframe(keyframe)

@@ -92,6 +92,9 @@ class _Smoother:
     def _estimated_points(self) -> set[int]:
         return self.in_graph_points
 
+    def finish(self) -> None:
+        pass  # no final pass
+
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t0 = time.perf_counter()
         report = self.front.add_keyframe(keyframe)

@@ -113,7 +113,8 @@ def cmd_run(args) -> None:
         raise InputError(f"--lever-arm must be 3 finite numbers (m, camera frame), got {args.lever_arm}")
     spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed,
                    registration_distance=args.registration_distance, refit_distance=args.refit_distance,
-                   lever_arm=None if args.lever_arm is None else tuple(args.lever_arm))
+                   lever_arm=None if args.lever_arm is None else tuple(args.lever_arm), damping=args.damping,
+                   gps_keyframes=args.gps_keyframes, final=args.final)
     if args.images is not None:
         scenario, fps = _image_scenario(args)
     else:
@@ -313,6 +314,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--lever-arm", type=float, nargs=3, metavar=("LX", "LY", "LZ"),
                      help="the GPS antenna in the camera frame (m; x right, y down, z forward): the GPS "
                           "measures t + R l")
+    run.add_argument("--gps-keyframes", choices=["newest", "window"], default="newest",
+                     help="window: the fusion constrains the mean position of the window's keyframes with GPS "
+                          "to the mean of their fixes (beyond the paper)")
+    run.add_argument("--final", choices=["none", "global"], default="none",
+                     help="global: after the last keyframe, one constrained BA of the method over the whole map "
+                          "with every keyframe's GPS (beyond the paper)")
+    run.add_argument("--damping", choices=["paper", "warm"], default="paper",
+                     help="warm: each fusion's lambda starts from the previous one's last accepted lambda "
+                          "(beyond the paper)")
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
 

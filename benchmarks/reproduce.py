@@ -73,14 +73,16 @@ class ReproduceConfig:
 
 def plan(config: ReproduceConfig) -> list[RunSpec]:
     """The runs of Tables 1-4: every method at the first k; fusion methods and sfm (the image-error
-    reference of Table 2) at every k; the weight sweep at the first k."""
+    reference of Table 2) at every k; the weight sweep at the first k. The tables need no per-keyframe
+    uncertainty (it changes no result and costs 6-8 ms per keyframe)."""
     k_main = config.k[0]
-    specs = [RunSpec(m, k_main, seed=config.seed) for m in config.methods]
+    specs = [RunSpec(m, k_main, seed=config.seed, uncertainty=False) for m in config.methods]
     for k in config.k[1:]:
-        specs += [RunSpec(m, k, seed=config.seed) for m in config.methods if m in (*FUSION_METHODS, "sfm")]
+        specs += [RunSpec(m, k, seed=config.seed, uncertainty=False) for m in config.methods
+                  if m in (*FUSION_METHODS, "sfm")]
     for m in ("uba", "iba"):
         if m in config.methods:
-            specs += [RunSpec(m, k_main, weight_scale=w, seed=config.seed) for w in config.sweep]
+            specs += [RunSpec(m, k_main, weight_scale=w, seed=config.seed, uncertainty=False) for w in config.sweep]
     return specs
 
 

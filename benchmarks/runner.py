@@ -31,7 +31,7 @@ import numpy as np
 
 from fusion import STRATEGIES, InputError, make_strategy
 from fusion.sequence import Estimator, FusionPipeline, GPSOnly, PipelineConfig, Scenario, SequenceResult, run_sequence
-from fusion.sequence.run import STAGES
+from fusion.sequence.run import STAGES, reprojection_rms
 from fusion.sequence.scenario import save_npz
 from fusion.sequence.trajectory import Trajectory, write_tum
 
@@ -58,6 +58,9 @@ class RunSpec:
     gps_sigma_scale: float = 1.0  # the baselines' GPS sigma: the GPS model's stationary error times this
     lever_arm: tuple[float, float, float] | None = None  # the GPS antenna in the camera frame (m)
     uncertainty: bool = True  # keyframes.csv's sigma_h_m (6-8 ms per keyframe; changes no result)
+    damping: str = PipelineConfig.damping  # "warm": lambda from the previous fusion (beyond the paper)
+    gps_keyframes: str = PipelineConfig.gps_keyframes  # "window": the window's mean GPS (beyond the paper)
+    final: str = PipelineConfig.final  # "global": a constrained BA over the whole map at the end
 
     @property
     def name(self) -> str:
@@ -68,7 +71,10 @@ class RunSpec:
         refit = "" if self.refit_distance == PipelineConfig.refit_distance else f"_rf{self.refit_distance:g}"
         sigma = "" if self.gps_sigma_scale == 1.0 else f"_s{self.gps_sigma_scale:g}"
         lever = "" if self.lever_arm is None else "_la" + "_".join(f"{v:g}" for v in self.lever_arm)
-        return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}"
+        damping = "" if self.damping == PipelineConfig.damping else f"_{self.damping}"
+        gps = "" if self.gps_keyframes == PipelineConfig.gps_keyframes else f"_{self.gps_keyframes}"
+        final = "" if self.final == PipelineConfig.final else f"_{self.final}"
+        return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}{damping}{gps}{final}"
 
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
@@ -76,7 +82,8 @@ def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
     config = PipelineConfig(k=spec.k, registration_distance=spec.registration_distance,
                             refit_distance=spec.refit_distance,
                             lever_arm=None if spec.lever_arm is None else tuple(spec.lever_arm),
-                            uncertainty=spec.uncertainty)
+                            uncertainty=spec.uncertainty, damping=spec.damping, gps_keyframes=spec.gps_keyframes,
+                            final=spec.final)
     if spec.lever_arm is not None and spec.method not in ("sfm", *FUSION_METHODS):
         raise InputError(f"--lever-arm is for the fusion pipeline (sfm, {', '.join(FUSION_METHODS)}), "
                          f"not {spec.method}")
@@ -140,6 +147,7 @@ def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Pa
         "wall_s": result.wall_s, "keyframes": int(len(rows)), "failures": result.failures,
         "statuses": result.statuses(), "pose_predicted": int(rows["pose_predicted"].sum()),
         "registrations": result.registrations, "measurements_hash": measurements_hash(scenario),
+        "reprojection_rms_px": None if result.map is None else reprojection_rms(scenario, result.map),
         **result.gps.info(), **result.extra, "versions": versions(),
     }
     if result.map is not None:

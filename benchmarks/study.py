@@ -36,7 +36,9 @@ import pandas as pd
 from scipy import stats
 
 from fusion import InputError
+from fusion.sequence.run import squared_reprojection_errors
 from fusion.sequence.scenario import read_scenario, write_scenario
+from fusion.sequence.sfm import SfMMap
 
 from .config import dataclass_from_dict, list_of, load_toml
 from .parallel import RunJob, Task, run_after
@@ -84,9 +86,11 @@ class StudyConfig:
         return config
 
     def validate(self, where: str = "study") -> None:
-        unknown = [m for m in self.methods if m not in METHODS]
+        unknown = [m for m in self.methods if m.split("+")[0] not in METHODS]
         if unknown:
             raise InputError(f"{where}: unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
+        for m in self.methods:
+            run_spec(m, self.k[0] if self.k else 40)
         missing = [d for d in self.drives if d not in self.drive]
         if missing:
             raise InputError(f"{where}: unknown drive(s) {missing}; known: {', '.join(sorted(self.drive))}")
@@ -148,12 +152,33 @@ def worlds(config: StudyConfig) -> list[World]:
     return [World(d, s) for s in range(1, config.seeds + 1) for d in config.drives]
 
 
-def specs(config: StudyConfig) -> list[RunSpec]:
-    """Every method at the first k; the fusion BAs and sfm (the image reference) at the others. The
-    study needs no per-keyframe uncertainty (it changes no result and costs 6-8 ms per keyframe)."""
-    out = [RunSpec(m, config.k[0], uncertainty=False) for m in config.methods]
+# the options a fusion method's label may carry: "eba+window+warm+global" (beyond the paper)
+VARIANTS = {"window": {"gps_keyframes": "window"}, "warm": {"damping": "warm"}, "global": {"final": "global"}}
+
+
+def run_spec(label: str, k: int, **extra) -> RunSpec:
+    """The run of a method label: a method, or a fusion BA with options joined by "+" (``VARIANTS``).
+    The study needs no per-keyframe uncertainty (it changes no result and costs 6-8 ms per keyframe)."""
+    method, *options = label.split("+")
+    fields: dict = {}
+    for option in options:
+        if method not in FUSION_METHODS or option not in VARIANTS:
+            raise InputError(f"study: unknown method {label!r}; a fusion BA ({', '.join(FUSION_METHODS)}) may "
+                             f"carry +{' +'.join(VARIANTS)}")
+        fields.update(VARIANTS[option])
+    return RunSpec(method, k, uncertainty=False, **fields, **extra)
+
+
+def _is_fusion(label: str) -> bool:
+    return label.split("+")[0] in FUSION_METHODS
+
+
+def specs(config: StudyConfig) -> list[tuple[str, RunSpec]]:
+    """(label, run) of every method at the first k; the fusion BAs and sfm (the image reference) at
+    the others."""
+    out = [(m, run_spec(m, config.k[0])) for m in config.methods]
     for k in config.k[1:]:
-        out += [RunSpec(m, k, uncertainty=False) for m in config.methods if m in (*FUSION_METHODS, "sfm")]
+        out += [(m, run_spec(m, k)) for m in config.methods if _is_fusion(m) or m == "sfm"]
     return out
 
 
@@ -164,7 +189,7 @@ def sweep_specs(config: StudyConfig) -> list[tuple[World, RunSpec]]:
         if drive not in config.drive:
             raise InputError(f"study: unknown sweep drive {drive!r}")
         for seed in range(1, config.sweep_seeds + 1):
-            out += [(World(drive, seed), RunSpec(m, config.k[0], gps_sigma_scale=s, uncertainty=False))
+            out += [(World(drive, seed), run_spec(m, config.k[0], gps_sigma_scale=s))
                     for m in config.methods if m in BASELINES for s in config.sigma_sweep]
     return out
 
@@ -212,7 +237,7 @@ def study(out: Path, config: StudyConfig, jobs: int, dask_scheduler: str | None,
     simulations = [Task(simulate_world, (vars(config.drive[w.drive]), w.seed, str(out / "worlds" / w.name),
                                          str(data) if data else None), w.name) for w in missing]
     runs = [RunJob(spec, out / "worlds" / w.name, out / "runs" / w.name / spec.name)
-            for w in all_worlds for spec in specs(config)]
+            for w in all_worlds for _, spec in specs(config)]
     runs += [RunJob(spec, out / "worlds" / w.name, out / "runs" / w.name / spec.name) for w, spec in sweep]
     report(f"{len(runs)} runs over {len(needed)} worlds ({', '.join(config.drives)}; seeds 1-{config.seeds})")
     summaries = run_after(simulations, runs, lambda r: r.scenario_dir.name, jobs, dask_scheduler,
@@ -229,19 +254,19 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
     rows = []
     for w in all_worlds:
         scenario = read_scenario(out / "worlds" / w.name)
-        runs = {spec.name: out / "runs" / w.name / spec.name for spec in specs(config)}
+        runs = {spec.name: out / "runs" / w.name / spec.name for _, spec in specs(config)}
         gps_m_gt = None
         reference = runs.get(RunSpec("gps", config.k[0]).name)
         if reference is not None:
             gps_m_gt = summaries[reference]["location_error_gt_m"]["mean"]
         sfm_map = _map(runs.get(RunSpec("sfm", config.k[0]).name))
-        for spec in specs(config):
+        for label, spec in specs(config):
             s = summaries[runs[spec.name]]
             g, t = s["location_error_gps_m"], s["location_error_gt_m"]
             keyframes = pd.read_csv(runs[spec.name] / "keyframes.csv")
             map_resets = int(s["statuses"].get("map-reset", 0))
             rows.append({
-                "drive": w.drive, "seed": w.seed, "method": spec.method, "k": spec.k,
+                "drive": w.drive, "seed": w.seed, "method": label, "k": spec.k,
                 "m_gps": g["mean"], "sigma_gps": g["std"], "max_gps": g["max"],
                 "m_gt": t["mean"], "sigma_gt": t["std"], "max_gt": t["max"],
                 "gt_ratio_to_gps": t["mean"] / gps_m_gt if gps_m_gt else np.nan,
@@ -252,6 +277,8 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
                 "rejected": int(s["statuses"].get("rejected", 0)),
                 "wall_s": s["wall_s"], "time_per_keyframe_median_s": s["time_per_keyframe_s"]["median"],
                 "update_flatness": _flatness(s.get("update_seconds")),
+                "reprojection_rms_px": s.get("reprojection_rms_px"),
+                "final_pass_s": (s.get("final_pass") or {}).get("seconds"),
                 "keyframes": s["keyframes"], "measurements_hash": s["measurements_hash"],
             })
     return pd.DataFrame(rows)
@@ -266,11 +293,11 @@ def sweep_rows(out: Path, sweep: list[tuple[World, RunSpec]], summaries: dict[Pa
     return pd.DataFrame(rows)
 
 
-def _map(run_dir: Path | None) -> dict | None:
+def _map(run_dir: Path | None) -> SfMMap | None:
     if run_dir is None or not (run_dir / "map.npz").exists():
         return None
     with np.load(run_dir / "map.npz") as data:
-        return {name: data[name] for name in data.files}
+        return SfMMap(**{name: data[name] for name in data.files})
 
 
 def _window_ratio(runs: dict[str, Path], spec: RunSpec, keyframes: pd.DataFrame) -> float:
@@ -292,36 +319,29 @@ def _flatness(update_seconds: list[float] | None) -> float:
     return float(np.median(u[-n:]) / np.median(u[n:2 * n]))
 
 
-def final_image_ratio(scenario, sfm_map: dict | None, method_map: dict | None) -> float:
+def final_image_ratio(scenario, sfm_map: SfMMap | None, method_map: SfMMap | None) -> float:
     """Table 2 for every method with points: per keyframe, the RMS reprojection error of the method's
     final poses and points over the SfM's, both over the same observations (those that both final
     maps hold as inliers); the mean over keyframes. NaN without points (EKF, GPS)."""
     if sfm_map is None or method_map is None:
         return np.nan
-    m = scenario.measurements
-    width = int(m.obs_track.max()) + 1
+    width = int(scenario.measurements.obs_track.max()) + 1
 
-    def keys(the_map: dict) -> np.ndarray:
-        return the_map["obs_keyframe"].astype(np.int64) * width + the_map["obs_track"]
+    def keys(the_map: SfMMap) -> np.ndarray:
+        return the_map.obs_keyframe.astype(np.int64) * width + the_map.obs_track
 
     common = np.intersect1d(keys(sfm_map), keys(method_map))
     if len(common) == 0:
         return np.nan
-    all_keys = m.obs_keyframe.astype(np.int64) * width + m.obs_track
-    order = np.argsort(all_keys)
-    uv = m.obs_uv[order[np.searchsorted(all_keys[order], common)]]
     keyframe, track = common // width, common % width
-    K = scenario.calibration.matrix()
+    n = len(sfm_map.R)
+    count = np.bincount(keyframe, minlength=n)
 
-    def rms(the_map: dict) -> np.ndarray:
-        point = the_map["point"][np.searchsorted(the_map["track"], track)]
-        q = np.einsum("nji,nj->ni", the_map["R"][keyframe], point - the_map["t"][keyframe])
-        sq = np.sum(((q @ K.T)[:, :2] / q[:, 2:3] - uv) ** 2, axis=1)
-        n = len(the_map["R"])
-        return np.sqrt(np.bincount(keyframe, sq, n) / np.maximum(np.bincount(keyframe, minlength=n), 1))
+    def rms(the_map: SfMMap) -> np.ndarray:
+        sq = squared_reprojection_errors(scenario, the_map, keyframe, track)
+        return np.sqrt(np.bincount(keyframe, sq, n) / np.maximum(count, 1))
 
-    seen = np.bincount(keyframe, minlength=len(sfm_map["R"])) > 0
-    ratio = (rms(method_map) / rms(sfm_map))[seen]
+    ratio = (rms(method_map) / rms(sfm_map))[count > 0]
     ratio = ratio[np.isfinite(ratio)]
     return float(ratio.mean()) if len(ratio) else np.nan
 
@@ -365,6 +385,7 @@ def summary_table(rows: pd.DataFrame, resamples: int) -> pd.DataFrame:
             "failure_rate": float(group["diverged"].mean()),
             "mean_m_gps": group["m_gps"].mean(), "mean_image_ratio": group["image_ratio"].mean(),
             "mean_image_ratio_window": group["image_ratio_window"].mean(),
+            "mean_reprojection_rms_px": pd.to_numeric(group["reprojection_rms_px"], errors="coerce").mean(),
             "median_time_per_keyframe_s": group["time_per_keyframe_median_s"].median(),
         })
     return pd.DataFrame(out)

@@ -127,6 +127,14 @@ def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame
                   verdict_line(paired, drive, "iba", "isam2-window", k1),
                   verdict_line(paired, drive, "isam2", "isam2-window", k1),
                   verdict_line(paired, drive, "isam2-window", "gps", k1)]
+    variants = [m for m in dict.fromkeys(rows.method) if "+" in m]
+    if variants:
+        parts += ["", f"Beyond the paper (k = {k1}): each variant against the GPS, the global iSAM2 and its own "
+                  "method with the paper's defaults:", ""]
+        for drive in drives + ["all"]:
+            for v in variants:
+                parts += [verdict_line(paired, drive, v, "gps", k1), verdict_line(paired, drive, v, "isam2", k1),
+                          verdict_line(paired, drive, v, v.split("+")[0], k1)]
     flat = rows[rows.method == "isam2-window"]["update_flatness"].dropna()
     if len(flat):
         parts += ["", f"isam2-window update time, median of the last tenth of a drive over the second tenth: "

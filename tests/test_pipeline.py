@@ -179,3 +179,44 @@ def test_registration_waits_for_the_chosen_gps_distance(drive, runs, tmp_path):
         first_fused = int(np.flatnonzero(rows["status"] == "fused")[0])
         travelled = np.linalg.norm(gps[:first_fused + 1, :2] - gps[0, :2], axis=1)
         assert travelled.max() > distance and travelled[:first_fused - 1].max() <= distance + 15.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["uba", "iba", "eba"])
+def test_the_global_pass_keeps_e_below_e_t(drive, method):
+    """--final global: one constrained BA over the whole map after the last keyframe; it never
+    accepts e >= e_t, and it moves the map towards the GPS it was given."""
+    from fusion import make_strategy
+    from fusion.sequence import FusionPipeline, PipelineConfig, run_sequence
+
+    pipeline = FusionPipeline(drive.calibration, make_strategy(method), PipelineConfig(k=30, final="global"))
+    result = run_sequence(pipeline, drive)
+    final = result.extra["final_pass"]
+    assert final["keyframes"] >= 0.9 * drive.measurements.n_keyframes and final["gps_keys"] > 50
+    if final["accepted"]:
+        assert final["e_ratio"] < final["e_t_ratio"] == pytest.approx(1.05**2)
+        assert final["gps_distance_rms_final_m"] < final["gps_distance_rms_start_m"]
+
+
+@pytest.mark.slow
+def test_the_global_pass_solved_sparse_equals_dense(drive, monkeypatch):
+    """The whole map's reduced system solved as a band (as on a long drive) or dense: the same pass."""
+    import fusion.solver.models as models
+    from fusion import make_strategy
+    from fusion.sequence import FusionPipeline, PipelineConfig, run_sequence
+
+    outcomes = []
+    for limit in (10**9, 0):
+        monkeypatch.setattr(models, "DENSE_LIMIT", limit)
+        pipeline = FusionPipeline(drive.calibration, make_strategy("uba"), PipelineConfig(k=30, final="global"))
+        monkeypatch.setattr(models, "DENSE_LIMIT", 10**9)  # the windows of the sequence stay dense
+        sequence_only = pipeline.finish
+        pipeline.finish = lambda: None
+        run_sequence(pipeline, drive)
+        monkeypatch.setattr(models, "DENSE_LIMIT", limit)
+        sequence_only()
+        outcomes.append((pipeline.final_pass, pipeline.positions()))
+    (dense, p_dense), (sparse, p_sparse) = outcomes
+    assert dense["iterations"] == sparse["iterations"]
+    assert sparse["e_ratio"] == pytest.approx(dense["e_ratio"], rel=1e-9)
+    np.testing.assert_allclose(p_sparse, p_dense, atol=1e-6)

@@ -84,3 +84,21 @@ def test_cleaning_drops_nan_and_duplicates_and_sorts():
     np.testing.assert_array_equal(cleaned.t, [0.0, 1.0, 2.0, 4.0])
     np.testing.assert_array_equal(cleaned.xyz[:, 0], [0.0, 1.0, 2.0, 4.0])
     assert (cleaned.dropped_nan, cleaned.dropped_duplicate, cleaned.reordered) == (2, 1, True)
+
+
+def test_warm_damping_starts_from_the_last_accepted_lambda():
+    """'warm': the first fusion is the paper's (no previous lambda); later ones start from the last
+    accepted lambda of the previous fusion, clamped to [1e-6, 1e2]."""
+    from fusion import EBA
+
+    pipeline = FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig(damping="warm"))
+    assert pipeline._strategy() == EBA()
+    pipeline._lambda = 1e-9
+    assert pipeline._strategy().lambda_init == 1e-6
+    pipeline._lambda = 1e-4
+    assert pipeline._strategy() == EBA(lambda_init=1e-4)
+    paper = FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig())
+    paper._lambda = 1e-4
+    assert paper._strategy() == EBA()
+    with pytest.raises(Exception, match="damping must be"):
+        FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig(damping="hot"))

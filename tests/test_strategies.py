@@ -166,3 +166,18 @@ def test_make_strategy_scales_the_weight_of_eq22():
     assert make_strategy("eba") == EBA()
     with pytest.raises(ValueError, match="no weight"):
         make_strategy("eba", 2.0)
+
+
+def test_eba_solving_each_tried_alpha_equals_eq19(monkeypatch):
+    """With many GPS keys EBA solves each tried alpha on its own instead of Eq. 19's 1 + 3 n columns:
+    the same iterations, the same result (to 1e-9)."""
+    import fusion.solver.strategies as strategies
+    from benchmarks.window import make_window
+
+    problem = make_window(np.random.default_rng(3), k=20, matches=300, gps_keys=3).problem
+    together = EBA(max_iterations=6).refine(problem)
+    monkeypatch.setattr(strategies, "EQ19_MAX_COLUMNS", 0)
+    each = EBA(max_iterations=6).refine(problem)
+    assert [(r.kind, r.accepted) for r in each.trace] == [(r.kind, r.accepted) for r in together.trace]
+    assert each.alpha == together.alpha and each.e_final == pytest.approx(together.e_final, rel=1e-9)
+    np.testing.assert_allclose(problem.c_of(each.x), problem.c_of(together.x), atol=1e-9)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Protocol
 
@@ -30,6 +30,9 @@ from .registration import RegistrationError, Similarity, fit_heading_scale, regi
 from .sfm import IncrementalSfM, SfMConfig, SfMFailure, SfMMap
 
 log = logging.getLogger(__name__)
+
+WARM_LAMBDA = (1e-6, 1e2)  # the clamp of a warm-started lambda ("warm" damping)
+GLOBAL_ITERATIONS = 10  # iterations of the "global" pass (It_max of the window BAs is 4)
 
 
 class KeyframeStatus(str, Enum):
@@ -106,6 +109,10 @@ class Estimator(Protocol):
         """The map at the end (poses, points, inlier observations), None for a method without points."""
         ...
 
+    def finish(self) -> None:
+        """Called once after the last keyframe (a final pass over the whole sequence, if any)."""
+        ...
+
 
 @dataclass(frozen=True)
 class PipelineConfig:
@@ -120,6 +127,9 @@ class PipelineConfig:
     divergence_distance: float = 30.0  # m: GPS and fused SfM this far apart ...
     divergence_time: float = 10.0  # s: ... for this long: the map is broken, rebuilt and registered again
     lever_arm: tuple[float, float, float] | None = None  # the GPS antenna in the camera frame (m): t + R l
+    damping: str = "paper"  # "warm": lambda starts from the previous fusion's last accepted one (beyond the paper)
+    gps_keyframes: str = "newest"  # "window": the mean of the window's GPS positions (beyond the paper)
+    final: str = "none"  # "global": one constrained BA over the whole map after the last keyframe (beyond the paper)
     uncertainty: bool = True  # each keyframe's position covariance in its window (keyframes.csv sigma_h_m)
     sfm: SfMConfig = SfMConfig()
 
@@ -186,6 +196,16 @@ class FusionPipeline:
         self._gated: set[int] = set()  # keyframes whose GPS the gate refused
         self._diverged_since: float | None = None
         self._registrations: list[dict] = []
+        self._lambda: float | None = None  # the last accepted lambda of a fusion ("warm" damping)
+        if config.damping not in ("paper", "warm"):
+            raise FusionError(f"damping must be 'paper' or 'warm', got {config.damping!r}")
+        if config.gps_keyframes not in ("newest", "window"):
+            raise FusionError(f"gps_keyframes must be 'newest' or 'window', got {config.gps_keyframes!r}")
+        if config.gps_keyframes == "window" and config.lever_arm is not None:
+            raise FusionError("gps_keyframes 'window' and a lever arm cannot be combined")
+        if config.final not in ("none", "global"):
+            raise FusionError(f"final must be 'none' or 'global', got {config.final!r}")
+        self.final_pass: dict | None = None  # what the global pass did (summary.json)
 
     # --- Estimator ------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:
@@ -200,6 +220,51 @@ class FusionPipeline:
 
     def final_map(self) -> SfMMap:
         return self.sfm.final_map()
+
+    def finish(self) -> None:
+        """After the last keyframe: the "global" pass if asked (``final="global"``)."""
+        if self.config.final == "global" and self.strategy is not None and self.registration is not None:
+            self._global_pass()
+
+    def _global_pass(self) -> None:
+        """One constrained BA of the pipeline's strategy over the whole current map (beyond the paper):
+        every keyframe with a GPS fix the gate accepted in c, e the reprojection error of every kept
+        observation, e_t = e_t_ratio e(x*) with x* the map at the end of the sequence. The reduced
+        camera system of a sequence is a narrow band: it is solved sparse (``normal.DENSE_LIMIT``)."""
+        t0 = time.perf_counter()
+        sfm = self.sfm
+        free = np.array([i for i in range(sfm.base, sfm.n_keyframes) if sfm.posed[i]])
+        try:
+            window = sfm.window(free, free)
+        except SfMFailure as exc:
+            log.warning("global pass skipped: %s", exc)
+            return
+        gps = {int(X(int(i))): self.gps[i] for i in window.free if self.gps[i] is not None and i not in self._gated}
+        if not gps:
+            return
+        strategy = replace(self.strategy, max_iterations=GLOBAL_ITERATIONS)
+        try:
+            result = strategy.refine(FusionProblem.from_model(window.model, window.state, gps))
+        except FusionError as exc:
+            log.warning("global pass failed: %s", exc)
+            self.final_pass = {"accepted": False, "reason": str(exc)}
+            return
+        if result.accepted:
+            sfm.write_back(window, result.x)
+        n_obs = len(window.factors)
+        self.final_pass = {
+            "strategy": strategy.name, "accepted": result.accepted, "iterations": result.iterations,
+            "keyframes": int(len(free)), "gps_keys": len(gps), "observations": n_obs,
+            "rms_px_start": float(np.sqrt(result.e_star / n_obs)), "rms_px_final": float(np.sqrt(result.e_final / n_obs)),
+            "e_ratio": result.e_final / result.e_star, "e_t_ratio": result.e_t / result.e_star,
+            "gps_distance_rms_start_m": result.gps_distance_star / np.sqrt(len(gps)),
+            "gps_distance_rms_final_m": result.gps_distance_final / np.sqrt(len(gps)),
+            "alpha": result.alpha, "reason": result.reason, "seconds": time.perf_counter() - t0,
+        }
+        log.info("global pass (%s, %d keyframes, %d GPS fixes): e/e* %.4f, RMS GPS distance %.2f -> %.2f m in %.0f s",
+                 strategy.name, len(free), len(gps), self.final_pass["e_ratio"],
+                 self.final_pass["gps_distance_rms_start_m"], self.final_pass["gps_distance_rms_final_m"],
+                 self.final_pass["seconds"])
 
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t_start = time.perf_counter()
@@ -363,8 +428,8 @@ class FusionPipeline:
             return
         pull = np.zeros(3)
         try:
-            problem = FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, lever_arm=cfg.lever_arm)
-            result = self.strategy.refine(problem)
+            problem = self._problem(window, x_star, j, gps)
+            result = self._strategy().refine(problem)
         except FusionError as exc:
             log.warning("keyframe %d: fusion failed: %s", j, exc)
             report.status = KeyframeStatus.FUSION_FAILED
@@ -374,11 +439,35 @@ class FusionPipeline:
         report.alpha = float("nan") if result.alpha is None else result.alpha
         report.rms = float(np.sqrt(result.e_final / n_obs))
         report.status = KeyframeStatus.FUSED if result.accepted else KeyframeStatus.REJECTED
+        accepted = [r.lambda_ for r in result.trace if r.accepted]
+        if accepted:
+            self._lambda = accepted[-1]
         if result.accepted:
             pull = result.x.t[newest] - x_star.t[newest]
             sfm.write_back(window, result.x)
         self.gate.record(keyframe_time, offset, pull)
         self._uncertainty(report, window.model, result.x, j)
+
+    def _problem(self, window, x_star, j: int, gps: np.ndarray) -> FusionProblem:
+        """The paper's problem (x1: the newest keyframe, at its GPS), or ("window") one constraint on
+        the mean position of the window's keyframes that have a GPS fix the gate accepted, at the mean
+        of their fixes: the GPS of the whole window, its white noise averaged, as one offset."""
+        if self.config.gps_keyframes == "newest":
+            return FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm)
+        fixes = {int(X(int(i))): self.gps[i] for i in window.free
+                 if self.gps[i] is not None and i not in self._gated and i >= self._segment[0]}
+        fixes[int(X(j))] = gps
+        if len(fixes) == 1:
+            return FusionProblem.from_model(window.model, x_star, fixes)
+        return FusionProblem.window_mean(window.model, x_star, fixes, anchor=int(X(j)))
+
+    def _strategy(self) -> Strategy:
+        """The paper's strategy, or ("warm" damping) one whose lambda starts from the last accepted
+        lambda of the previous fusion, clamped to [1e-6, 1e2]: It_max = 4 is then not spent on steps
+        that a window like the previous one rejects (beyond the paper)."""
+        if self.config.damping == "paper" or self._lambda is None:
+            return self.strategy
+        return replace(self.strategy, lambda_init=float(np.clip(self._lambda, WARM_LAMBDA[0], WARM_LAMBDA[1])))
 
     def _uncertainty(self, report: KeyframeReport, model, x, j: int) -> None:
         """The newest keyframe's horizontal 1-sigma (the major semi-axis of its position covariance
@@ -428,3 +517,6 @@ class GPSOnly:
 
     def final_map(self) -> None:
         return None
+
+    def finish(self) -> None:
+        pass

@@ -113,6 +113,29 @@ class SequenceResult:
         return sum(r.status in (KeyframeStatus.FAILED, KeyframeStatus.FUSION_FAILED) for r in self.reports)
 
 
+def squared_reprojection_errors(scenario: Scenario, the_map: SfMMap, keyframe: np.ndarray,
+                                track: np.ndarray) -> np.ndarray:
+    """The squared pixel error of each observation (keyframe[i], track[i]) of the scenario in the
+    map's final poses and points (every pair must be one of the map's observations)."""
+    m = scenario.measurements
+    width = int(m.obs_track.max()) + 1
+    all_keys = m.obs_keyframe.astype(np.int64) * width + m.obs_track
+    order = np.argsort(all_keys)
+    uv = m.obs_uv[order[np.searchsorted(all_keys[order], keyframe.astype(np.int64) * width + track)]]
+    point = the_map.point[np.searchsorted(the_map.track, track)]
+    q = np.einsum("nji,nj->ni", the_map.R[keyframe], point - the_map.t[keyframe])
+    projected = (q @ scenario.calibration.matrix().T)[:, :2] / q[:, 2:3]
+    return np.sum((projected - uv) ** 2, axis=1)
+
+
+def reprojection_rms(scenario: Scenario, the_map: SfMMap) -> float:
+    """The RMS reprojection error (px) of the final map over every observation it kept."""
+    if len(the_map.obs_keyframe) == 0:
+        return float("nan")
+    return float(np.sqrt(np.mean(squared_reprojection_errors(scenario, the_map, the_map.obs_keyframe,
+                                                             the_map.obs_track))))
+
+
 def run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[int], None] | None = None,
                  should_stop: Callable[[], bool] | None = None) -> SequenceResult:
     """Feed every keyframe of ``scenario`` to ``estimator``; ``progress(n)`` after each, and a
@@ -126,6 +149,7 @@ def run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[i
             progress(kf.index + 1)
         if should_stop is not None and should_stop():
             raise KeyboardInterrupt
+    estimator.finish()
     wall = time.perf_counter() - t0
     if estimator.name != "gps" and not estimator.registrations:
         log.warning("%s: the GPS never got far enough from its first fix: the map was never registered in "
@@ -141,5 +165,7 @@ def run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[i
     extra = {}
     if hasattr(estimator, "update_seconds"):  # a smoother's time per update (optional)
         extra["update_seconds"] = list(estimator.update_seconds)
+    if getattr(estimator, "final_pass", None) is not None:  # what a final pass did (optional)
+        extra["final_pass"] = estimator.final_pass
     return SequenceResult(estimator.name, Trajectory(times, positions, body), rotations, gps, reports,
                           estimator.registrations, wall, estimator.final_map(), extra)

@@ -450,3 +450,60 @@ class LeverArmModel:
             turn = Rotation.from_rotvec(reduced[u - 3]).as_matrix()
             reduced[u] += self.model.rotation(state, k) @ (lever - turn @ lever)
         return self.model.retract(state, Step(reduced, step.points))
+
+
+class WindowMeanModel:
+    """Several GPS-keyed positions fused as one: their weighted mean (weights summing to 1). The
+    ``anchor`` key's translation unknowns are replaced by that mean, s = sum_i w_i t_i, so that
+    c(x) = s - sum_i w_i g_i is linear with C1 = I and C2 = 0 (Eq. 8): UBA and IBA weigh the mean
+    offset as the paper weighs the newest one, EBA's reduction holds it exactly. The chart is linear
+    and mixes only the reduced unknowns, d t_anchor = (d s - sum_(i != anchor) w_i d t_i) / w_anchor
+    (``normal.ChartedNormalEquations``). Beyond the paper: ``--gps-keyframes window``."""
+
+    def __init__(self, model: ResidualModel, weights: dict[int, float], anchor: int):
+        self.model = model
+        total = sum(weights.values())
+        self.weights = {int(k): float(w) / total for k, w in weights.items()}
+        self.anchor = int(anchor)
+        if self.anchor not in self.weights or self.weights[self.anchor] <= 0:
+            raise InvalidProblemError("the window's anchor must be one of its weighted keys")
+        self.fixed = model.fixed
+        self.position_index = model.position_index
+        self.factors = getattr(model, "factors", None)
+
+    def _T(self, n: int) -> np.ndarray:
+        """d_base = T d_ours."""
+        T = np.eye(n)
+        a = self.model.position_index[self.anchor]
+        w_a = self.weights[self.anchor]
+        T[a, a] = 1.0 / w_a
+        for k, w in self.weights.items():
+            if k != self.anchor:
+                T[np.ix_(a, self.model.position_index[k])] = -w / w_a * np.eye(3)
+        return T
+
+    def error(self, state: State) -> float:
+        return self.model.error(state)
+
+    def position(self, state: State, key: int) -> np.ndarray:
+        if key != self.anchor:
+            return self.model.position(state, key)
+        return sum(w * self.model.position(state, k) for k, w in self.weights.items())
+
+    def rotation(self, state: State, key: int) -> np.ndarray:
+        return self.model.rotation(state, key)
+
+    def index_of(self, key: int) -> tuple[str, np.ndarray] | None:
+        return self.model.index_of(key)
+
+    def to_values(self, state: State) -> gtsam.Values:
+        return self.model.to_values(state)
+
+    def linearize(self, state: State):
+        from .normal import ChartedNormalEquations
+
+        lin = self.model.linearize(state)
+        return ChartedNormalEquations(lin, self._T(len(lin.g.reduced)))
+
+    def retract(self, state: State, step: Step) -> State:
+        return self.model.retract(state, Step(self._T(len(step.reduced)) @ step.reduced, step.points))

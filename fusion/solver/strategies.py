@@ -26,6 +26,10 @@ from .models import State
 from .normal import NormalEquations, Step
 from .problem import FusionProblem, FusionResult, IterationRecord
 
+# EBA's Eq. 19 takes (-g2, H21) as right-hand sides of one solve up to this many H21 columns (8 GPS
+# keys); beyond, each tried alpha is solved for on its own (``eba_iterations``).
+EQ19_MAX_COLUMNS = 24
+
 # A strategy's loop: yields (record, x) after every iteration, returns the FusionResult.
 Iterations = Generator[tuple[IterationRecord, State], None, FusionResult]
 
@@ -204,20 +208,36 @@ def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lamb
     alpha = alpha_old = 1.0  # alpha_old alternates E- and U-iterations
     trace: list[IterationRecord] = []
     it = 0
+    # Eq. 19 solves (-g2, H21) together: 1 + 3 right-hand sides per GPS key, for all tried alphas at
+    # once. With many GPS keys (a whole map's) that is thousands of columns: then each tried alpha
+    # gets its own solve of (H2 + lam diag(H2)) Delta_2 = -g2 + H21 c_alpha instead (the same Delta_2).
+    per_try = len(x1) > EQ19_MAX_COLUMNS
     for it in range(1, max_iterations + 1):
         if lin is None:  # derivative update
             lin = model.linearize(x)
             # right-hand sides of Eq. 19: (-g2, H21), one column of H per x1 coordinate
-            rhs = Step.stack([-lin.g] + [lin.column(i) for i in x1])
+            rhs = -lin.g if per_try else Step.stack([-lin.g] + [lin.column(i) for i in x1])
+        damping = lin.diagonal() * lam
         try:  # solve (H2 + lam diag(H2)) (Delta_2^a Delta_2^b) = (-g2 H21), x1 rows and columns removed
-            solution = lin.solve(lin.diagonal() * lam, rhs, frozen=x1)
+            solution = lin.solve(damping, rhs, frozen=x1)
         except SingularSystemError:
             trace.append(IterationRecord("U", False, err, err, lam, alpha, None))
             lam *= lambda_factor
             yield trace[-1], x
             continue
-        delta_a = solution.column(0)
-        delta_b = Step(solution.reduced[:, 1:], solution.points[:, :, 1:])
+        if per_try:
+            delta_a = solution
+
+            def delta_b_times(c_alpha: np.ndarray) -> Step:
+                along = Step.zeros_like(lin.g)
+                along.reduced[x1] = c_alpha
+                return lin.solve(damping, lin.times(along), frozen=x1)  # (H2 + lam D2)^-1 H21 c_alpha
+        else:
+            delta_a = solution.column(0)
+            delta_b = Step(solution.reduced[:, 1:], solution.points[:, :, 1:])
+
+            def delta_b_times(c_alpha: np.ndarray) -> Step:
+                return delta_b.combine(c_alpha)
         c = problem.c_of(x)
 
         # E-iteration: try to decrease alpha with bounded e
@@ -225,7 +245,11 @@ def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lamb
             alpha_try = 0.0
             for _ in range(tries):
                 c_alpha = constraint(c, alpha_try)
-                delta = delta_a + delta_b.combine(c_alpha)  # Delta_2 = Delta_2^a + Delta_2^b c_alpha
+                try:
+                    delta = delta_a + delta_b_times(c_alpha)  # Delta_2 = Delta_2^a + Delta_2^b c_alpha
+                except SingularSystemError:
+                    candidate = None
+                    break
                 delta.reduced[x1] = -c_alpha  # Delta_1 = -c_alpha(x) (Eq. 9)
                 candidate = model.retract(x, delta)
                 err_try = model.error(candidate)
