@@ -449,17 +449,18 @@ class FusionPipeline:
         self._uncertainty(report, window.model, result.x, j)
 
     def _problem(self, window, x_star, j: int, gps: np.ndarray) -> FusionProblem:
-        """The paper's problem (x1: the newest keyframe, at its GPS), or ("window") one constraint on
-        the mean position of the window's keyframes that have a GPS fix the gate accepted, at the mean
-        of their fixes: the GPS of the whole window, its white noise averaged, as one offset."""
-        if self.config.gps_keyframes == "newest":
-            return FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm)
-        fixes = {int(X(int(i))): self.gps[i] for i in window.free
-                 if self.gps[i] is not None and i not in self._gated and i >= self._segment[0]}
-        fixes[int(X(j))] = gps
-        if len(fixes) == 1:
-            return FusionProblem.from_model(window.model, x_star, fixes)
-        return FusionProblem.window_mean(window.model, x_star, fixes, anchor=int(X(j)))
+        """The paper's problem: x1 the newest keyframe, at its GPS. With ``gps_keyframes="window"``
+        (beyond the paper) its target is the GPS of the whole window carried to it by the SfM's own
+        motion, g~_j = t_j(x*) + mean_i (g_i - t_i(x*)) over the window's keyframes whose fix the gate
+        accepted: the GPS's white noise averaged over the window, the newest keyframe still the one
+        constrained (a constraint on the window's mean position instead leaves its heading free: its
+        error grew to 11 m on the quick drive)."""
+        if self.config.gps_keyframes == "window":
+            fixes = [(window.row(int(i)), self.gps[i]) for i in window.free
+                     if self.gps[i] is not None and i not in self._gated and i >= self._segment[0]]
+            offsets = [g - x_star.t[row] for row, g in fixes] or [gps - x_star.t[window.row(j)]]
+            gps = x_star.t[window.row(j)] + np.mean(offsets, axis=0)
+        return FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm)
 
     def _strategy(self) -> Strategy:
         """The paper's strategy, or ("warm" damping) one whose lambda starts from the last accepted

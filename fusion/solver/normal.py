@@ -203,68 +203,6 @@ class NormalEquations:
         return Step(xc, xp) if multi else Step(xc[:, 0], xp[:, :, 0])
 
 
-@dataclass(frozen=True)
-class ChartedNormalEquations:
-    """The normal equations of ``base`` in another chart of the reduced unknowns, d_old = T d_new
-    (T invertible, the points untouched): H' = [[T^T U T, T^T W], [W^T T, V]], g' = (T^T g_r, g_p).
-    The points are eliminated in the base chart and T applied to the small reduced system, so a T
-    that mixes many cameras (a window's mean position) adds nothing to the elimination. Dense only."""
-
-    base: NormalEquations
-    T: np.ndarray  # (nr, nr)
-
-    def __post_init__(self) -> None:
-        if self.base.sparse:
-            raise SingularSystemError("a charted reduced system must be dense (a window, not a whole map)")
-
-    @cached_property
-    def U(self) -> np.ndarray:
-        return self.T.T @ self.base.U @ self.T
-
-    @cached_property
-    def g(self) -> Step:
-        return Step(self.T.T @ self.base.g.reduced, self.base.g.points)
-
-    @property
-    def sparse(self) -> bool:
-        return False
-
-    def diagonal(self) -> Step:
-        return Step(np.diag(self.U).copy(), np.diagonal(self.base.V, axis1=1, axis2=2).copy())
-
-    def column(self, index: int) -> Step:
-        through = self.base.times(Step(self.T[:, index].copy(), np.zeros_like(self.base.g.points)))
-        return Step(self.T.T @ through.reduced, through.points)
-
-    def times(self, x: Step) -> Step:
-        y = self.base.times(Step(self.T @ x.reduced, x.points))
-        return Step(self.T.T @ y.reduced, y.points)
-
-    def solve(self, damping: Step, rhs: Step, frozen: np.ndarray | None = None) -> Step:
-        """(H' + diag(damping)) X = rhs: the points eliminated in the base chart with their damping,
-        then (T^T S T + D) x = b + T^T r0 in the new one, x_old = T x, the points back-substituted."""
-        base, b = self.base, self.base.blocks
-        multi = rhs.reduced.ndim == 2
-        bc = np.ascontiguousarray(rhs.reduced if multi else rhs.reduced[:, None], float)
-        bp = np.ascontiguousarray(rhs.points if multi else rhs.points[:, :, None], float)
-        eliminate, back_substitute, _ = KERNELS[b.H]
-        S, r0, V_inv, ok = eliminate(base.U, np.zeros(len(bc)), base.W.data, b.block_row, b.by_point, b.point_ptr,
-                                     base.V, damping.points, np.zeros_like(bc), bp)
-        if not ok:
-            raise SingularSystemError("a point block of the damped hessian is singular")
-        S = np.triu(S) + np.triu(S, 1).T  # the kernel fills the upper triangle
-        S_new = self.T.T @ S @ self.T + np.diag(damping.reduced)
-        r_new = bc + self.T.T @ r0
-        x_new = np.zeros_like(bc)
-        active = np.ones(len(S_new), bool)
-        if frozen is not None:
-            active[frozen] = False
-        if active.any():
-            x_new[active] = _cholesky_solve(np.ascontiguousarray(S_new[np.ix_(active, active)]), r_new[active])
-        xp = back_substitute(base.W.data, b.block_row, b.by_point, b.point_ptr, V_inv, bp, self.T @ x_new)
-        return Step(x_new, xp) if multi else Step(x_new[:, 0], xp[:, :, 0])
-
-
 def _eliminate_blocks(U: sp.spmatrix, d_red: np.ndarray, W: sp.bsr_matrix, b: PointBlocks, V: np.ndarray,
                       d_pts: np.ndarray, bc: np.ndarray, bp: np.ndarray):
     """The point elimination into the blocks of the reduced system's pattern (``PointBlocks.pairs``),

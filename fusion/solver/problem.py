@@ -18,8 +18,7 @@ from factors.projection import ProjectionFactors
 
 from ..errors import InvalidProblemError
 from ..errors import SingularSystemError
-from .models import (GraphModel, LeverArmModel, ProjectionModel, ProjectionState, ResidualModel, State,
-                     WindowMeanModel, _skew)
+from .models import GraphModel, LeverArmModel, ProjectionModel, ProjectionState, ResidualModel, State, _skew
 from .normal import Step
 
 log = logging.getLogger(__name__)
@@ -72,21 +71,6 @@ class FusionProblem:
         self._setup(model, state, gps, fixed, lever_arm)
         self.__dict__["graph"] = graph
         self.__dict__["x_star_values"] = x_star
-
-    @classmethod
-    def window_mean(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
-                    anchor: int, weights: Mapping[int, float] | None = None) -> "FusionProblem":
-        """The GPS of several keyframes as one constraint on their (weighted) mean position, held by
-        the ``anchor``'s translation unknowns (``models.WindowMeanModel``; beyond the paper). Equal
-        weights by default."""
-        weights = {int(k): 1.0 for k in gps} if weights is None else {int(k): float(w) for k, w in weights.items()}
-        if set(weights) != {int(k) for k in gps}:
-            raise InvalidProblemError("window_mean: one weight per GPS key")
-        mean_model = WindowMeanModel(model, weights, anchor)
-        mean_gps = sum(mean_model.weights[int(k)] * np.asarray(v, float) for k, v in gps.items())
-        problem = cls.__new__(cls)
-        problem._setup(mean_model, x_star, {anchor: mean_gps}, model.fixed, None)
-        return problem
 
     @classmethod
     def from_model(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
