@@ -18,6 +18,7 @@ Reduced unknowns (poses and any non-point variable) come first, in sorted key or
 from __future__ import annotations
 
 from collections.abc import Callable, Set
+from functools import cached_property
 from dataclasses import dataclass
 from typing import Protocol, Union
 
@@ -303,22 +304,33 @@ class GraphModel:
     def to_values(self, values: gtsam.Values) -> gtsam.Values:
         return values
 
-    def _chart(self, values: gtsam.Values) -> sp.csr_matrix:
-        """T with xi_gtsam = T xi_ours: identity, except v = R^T u for the translation of a pose."""
-        rows, cols, vals = [], [], []
+    @cached_property
+    def _chart_pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int], np.ndarray]:
+        """The fixed part of ``_chart``: GTSAM's column and ours of every unknown (the identity), and
+        where each pose's 3 x 3 translation block goes (its 9 entries replace 3 of the identity's)."""
+        gtsam_cols, our_cols, poses, block_rows, block_cols = [], [], [], [], []
         for k, ours in self._our_offset.items():
             base, d = self._gtsam_offset[k], self._dims[k]
-            block = np.eye(d)
+            keep = np.arange(d)
             if self._is_pose[k]:
-                block[3:6, 3:6] = self.rotation(values, k).T
-            r, c = np.nonzero(block)
-            rows.append(base + r)
-            cols.append(ours + c)
-            vals.append(block[r, c])
+                keep = keep[(keep < 3) | (keep >= 6)]
+                poses.append(k)
+                r, c = np.meshgrid(np.arange(3, 6), np.arange(3, 6), indexing="ij")
+                block_rows.append(base + r.ravel())
+                block_cols.append(ours + c.ravel())
+            gtsam_cols.append(base + keep)
+            our_cols.append(ours + keep)
+        blocks = np.concatenate(block_rows + [np.zeros(0, int)]), np.concatenate(block_cols + [np.zeros(0, int)])
+        return np.concatenate(gtsam_cols), np.concatenate(our_cols), blocks[0], poses, blocks[1]
+
+    def _chart(self, values: gtsam.Values) -> sp.csr_matrix:
+        """T with xi_gtsam = T xi_ours: identity, except v = R^T u for the translation of a pose."""
+        gtsam_cols, our_cols, block_rows, poses, block_cols = self._chart_pattern
+        rotations = np.array([self.rotation(values, k).T for k in poses]).reshape(-1)
         n = sum(self._dims[k] for k in self._our_offset)
-        return sp.csr_matrix(
-            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(self._gtsam_columns, n)
-        )
+        return sp.csr_matrix((np.r_[np.ones(len(gtsam_cols)), rotations],
+                              (np.r_[gtsam_cols, block_rows], np.r_[our_cols, block_cols])),
+                             shape=(self._gtsam_columns, n))
 
     def linearize(self, values: gtsam.Values) -> NormalEquations:
         triplets = self.graph.linearize(values).sparseJacobian_()
@@ -328,7 +340,8 @@ class GraphModel:
         A = sp.csr_matrix((s[~is_b], (i[~is_b], j[~is_b])), shape=(m, self._gtsam_columns))
         E = -np.bincount(i[is_b], s[is_b], minlength=m)  # GTSAM linearises as A dx - b, b = -E
         J = (A @ self._chart(values)).tocsc()
-        H = (2.0 * (J.T @ J)).tocsr()
+        H = (J.T @ J).tocsr()
+        H.data *= 2.0  # H = 2 J^T J (in place: no second copy of H)
         g = 2.0 * (J.T @ E)
         nr = self.nr
         npt = len(self.point_keys)
