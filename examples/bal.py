@@ -9,10 +9,11 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import C, P
 
-from common import fuse, perturbed
+from common import arguments, fuse, perturbed
 
 
-def main() -> None:
+def build() -> dict:
+    """The graph, its start, the fixed keys, the GPS key and its GPS (the arguments of ``fuse``)."""
     rng = np.random.default_rng(4)
     scene = gtsam.SfmData.FromBalFile(gtsam.findExampleDataFile("dubrovnik-3-7-pre"))
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
@@ -28,8 +29,12 @@ def main() -> None:
     fixed = {C(0), P(0)}  # the gauge: a camera, and a point for the scale
     newest = C(scene.numberCameras() - 1)
     # a GPS 0.3 units from the camera's centre in x* (the scene's cameras are some 10 units apart)
-    fuse("BAL, camera variables", graph, perturbed(start, rng, [C(1), C(2)], 1e-4), fixed, newest,
-         gps_offset=0.3 * np.array([1.0, -0.5, 0.3]))
+    return arguments("BAL, camera variables", graph, perturbed(start, rng, [C(1), C(2)], 1e-4), fixed, newest,
+                     gps_offset=0.3 * np.array([1.0, -0.5, 0.3]))
+
+
+def main() -> None:
+    fuse(**build())
 
 
 if __name__ == "__main__":

@@ -10,14 +10,14 @@ from fusion import EBA, IBA, UBA, FusionProblem, minimise
 
 
 def fuse(title: str, graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, fixed: set[int], key: int,
-         gps: np.ndarray | None = None, gps_offset: np.ndarray = np.zeros(3)) -> dict[str, float]:
+         gps: np.ndarray | None = None, gps_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> dict[str, float]:
     """x* from ``start``, then UBA, IBA and EBA pulling variable ``key`` towards ``gps`` (default:
     its position in x*, plus ``gps_offset``); prints one line per strategy and returns the final
     GPS distances by strategy."""
     x_star = minimise(graph, start, fixed)
     problem = FusionProblem(graph, x_star, {key: np.zeros(3)}, fixed)
     if gps is None:
-        gps = problem.model.position(problem.x_star, key) + gps_offset
+        gps = problem.model.position(problem.x_star, key) + np.asarray(gps_offset)
     problem = FusionProblem(graph, x_star, {key: gps}, fixed)
     path = "compiled fast path" if type(problem.model).__name__ == "ProjectionModel" else "GTSAM's linearisation"
     print(f"{title}: {graph.size()} factors, e(x*) = {problem.e_star:.4g} (whitened, squared), "
@@ -32,6 +32,13 @@ def fuse(title: str, graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, fix
               f"{result.gps_distance_final:.3f} m{alpha}, 1-sigma position {np.round(sigma, 4)} m")
         distances[strategy.name] = result.gps_distance_final
     return distances
+
+
+def arguments(title: str, graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, fixed: set[int], key: int,
+              gps: np.ndarray | None = None, gps_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> dict:
+    """What an example's ``build()`` returns: the arguments of ``fuse``."""
+    return {"title": title, "graph": graph, "start": start, "fixed": fixed, "key": key, "gps": gps,
+            "gps_offset": gps_offset}
 
 
 def perturbed(values: gtsam.Values, rng: np.random.Generator, keys: list[int], sigma: float = 0.05) -> gtsam.Values:

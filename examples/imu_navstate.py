@@ -11,12 +11,13 @@ import numpy as np
 from gtsam.examples.IMUKittiExampleGPS import getImuParams, loadKittiData
 from gtsam.symbol_shorthand import B, N
 
-from common import fuse
+from common import arguments, fuse
 
 EPOCHS = 12  # GPS fixes (about 1 s apart) from the first one
 
 
-def main() -> None:
+def build() -> dict:
+    """The graph, its start, the fixed keys, the GPS key and its GPS (the arguments of ``fuse``)."""
     calibration, imu, gps = loadKittiData()
     params = getImuParams(calibration)
     gps_noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.5)
@@ -46,7 +47,11 @@ def main() -> None:
         graph.add(gtsam.ImuFactor2(N(i - 1), N(i), B(0), pim))
     last = gps[first + EPOCHS - 1].position
     # the last fix is 2 m off: a GPS error the IMU, bounded, can only partly follow
-    fuse("IMU (NavState) with GPS", graph, start, set(), N(EPOCHS - 1), last + np.array([2.0, -1.0, 0.0]))
+    return arguments("IMU (NavState) with GPS", graph, start, set(), N(EPOCHS - 1), last + np.array([2.0, -1.0, 0.0]))
+
+
+def main() -> None:
+    fuse(**build())
 
 
 if __name__ == "__main__":

@@ -9,10 +9,11 @@ import numpy as np
 from gtsam.examples import SFMdata
 from gtsam.symbol_shorthand import L, X
 
-from common import fuse, perturbed
+from common import arguments, fuse, perturbed
 
 
-def main() -> None:
+def build() -> dict:
+    """The graph, its start, the fixed keys, the GPS key and its GPS (the arguments of ``fuse``)."""
     rng = np.random.default_rng(0)
     K = gtsam.Cal3_S2(50.0, 50.0, 0.0, 50.0, 50.0)
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
@@ -29,7 +30,12 @@ def main() -> None:
     fixed = {X(0), X(1)}  # the gauge, scale included
     start = perturbed(truth, rng, [X(i) for i in range(2, len(poses))] + [L(j) for j in range(len(points))])
     newest = X(len(poses) - 1)
-    fuse("projection factors", graph, start, fixed, newest, poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+    return arguments("projection factors", graph, start, fixed, newest,
+                     poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+
+
+def main() -> None:
+    fuse(**build())
 
 
 if __name__ == "__main__":

@@ -8,10 +8,11 @@ import numpy as np
 from gtsam.examples import SFMdata
 from gtsam.symbol_shorthand import X
 
-from common import fuse, perturbed
+from common import arguments, fuse, perturbed
 
 
-def main() -> None:
+def build() -> dict:
+    """The graph, its start, the fixed keys, the GPS key and its GPS (the arguments of ``fuse``)."""
     rng = np.random.default_rng(3)
     K = gtsam.Cal3_S2(50.0, 50.0, 0.0, 50.0, 50.0)
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
@@ -25,8 +26,12 @@ def main() -> None:
             factor.add(gtsam.PinholeCameraCal3_S2(pose, K).project(point) + rng.normal(0.0, 1.0, 2), X(i))
         graph.add(factor)
     start = perturbed(truth, rng, [X(i) for i in range(2, len(poses))])
-    fuse("smart projection factors", graph, start, {X(0), X(1)}, X(len(poses) - 1),
-         poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+    return arguments("smart projection factors", graph, start, {X(0), X(1)}, X(len(poses) - 1),
+                     poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+
+
+def main() -> None:
+    fuse(**build())
 
 
 if __name__ == "__main__":

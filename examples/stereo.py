@@ -8,10 +8,11 @@ import numpy as np
 from gtsam.examples import SFMdata
 from gtsam.symbol_shorthand import L, X
 
-from common import fuse, perturbed
+from common import arguments, fuse, perturbed
 
 
-def main() -> None:
+def build() -> dict:
+    """The graph, its start, the fixed keys, the GPS key and its GPS (the arguments of ``fuse``)."""
     rng = np.random.default_rng(2)
     K = gtsam.Cal3_S2Stereo(50.0, 50.0, 0.0, 50.0, 50.0, 0.5)
     noise = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
@@ -26,7 +27,12 @@ def main() -> None:
     for j, point in enumerate(points):
         truth.insert(L(j), point)
     start = perturbed(truth, rng, [X(i) for i in range(1, len(poses))] + [L(j) for j in range(len(points))])
-    fuse("stereo factors", graph, start, {X(0)}, X(len(poses) - 1), poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+    return arguments("stereo factors", graph, start, {X(0)}, X(len(poses) - 1),
+                     poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+
+
+def main() -> None:
+    fuse(**build())
 
 
 if __name__ == "__main__":
