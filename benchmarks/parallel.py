@@ -52,13 +52,16 @@ def execute(tasks: Sequence[Task], jobs: int, dask_scheduler: str | None,
             t = queue.pop(0)
             queue.extend(on_done(t.label, t.function(*t.args)) or ())
     else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        pool = ProcessPoolExecutor(max_workers=jobs)
+        try:
             futures = {pool.submit(t.function, *t.args): t for t in tasks}
             while futures:
                 done, _ = wait(futures, return_when=FIRST_COMPLETED)
                 for future in done:
                     for follow in on_done(futures.pop(future).label, future.result()) or ():
                         futures[pool.submit(follow.function, *follow.args)] = follow
+        finally:  # on an interrupt or an error, the queued tasks are dropped; the running ones end
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:

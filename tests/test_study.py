@@ -164,3 +164,27 @@ def test_the_fixed_lag_window_stays_bounded_over_a_long_drive():
     assert poses.max() <= 10 and poses[-1] == 10
     third = len(points) // 3
     assert points[-third:].max() <= 1.5 * points[third:2 * third].max()
+
+
+def _mark(directory: str, index: int) -> int:
+    import time
+    from pathlib import Path
+
+    time.sleep(0.3)
+    (Path(directory) / f"{index}.done").touch()
+    return index
+
+
+def test_an_interrupt_drops_the_queued_tasks_of_the_pool(tmp_path):
+    """Ctrl-C during a parallel study: the runs under way end, the queued ones are not started
+    (the pool used to run the whole queue before the interrupt got through)."""
+    from benchmarks.parallel import Task, execute
+
+    def on_done(label, result):
+        raise KeyboardInterrupt
+
+    tasks = [Task(_mark, (str(tmp_path), i), str(i)) for i in range(12)]
+    with pytest.raises(KeyboardInterrupt):
+        execute(tasks, jobs=2, dask_scheduler=None, on_done=on_done)
+    started = len(list(tmp_path.glob("*.done")))
+    assert 1 <= started <= 8, started  # those running and the pool's look-ahead (jobs + 1), never all 12
