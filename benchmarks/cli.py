@@ -315,8 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the GPS antenna in the camera frame (m; x right, y down, z forward): the GPS "
                           "measures t + R l")
     run.add_argument("--gps-keyframes", choices=["newest", "window"], default="newest",
-                     help="window: the fusion constrains the mean position of the window's keyframes with GPS "
-                          "to the mean of their fixes (beyond the paper)")
+                     help="window: the newest keyframe's GPS target is its SfM position plus the mean GPS-minus-SfM "
+                          "offset over the window's keyframes (beyond the paper)")
     run.add_argument("--final", choices=["none", "global"], default="none",
                      help="global: after the last keyframe, one constrained BA of the method over the whole map "
                           "with every keyframe's GPS (beyond the paper)")

@@ -220,3 +220,27 @@ def test_the_global_pass_solved_sparse_equals_dense(drive, monkeypatch):
     assert dense["iterations"] == sparse["iterations"]
     assert sparse["e_ratio"] == pytest.approx(dense["e_ratio"], rel=1e-9)
     np.testing.assert_allclose(p_sparse, p_dense, atol=1e-6)
+
+
+NOISE_FREE = {"seed": 7, "route": [["straight", 120], ["turn", 90, 12], ["straight", 80]],
+              "scene": {"vehicles": 0}, "noise": {"pixel_sigma": 0.0, "outlier_fraction": 0.0},
+              "gps": {"rate": 25.0, "sigma_markov": 0.0, "sigma_white": 0.0, "excursions_per_hour": 0.0}}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["iba", "eba"])
+def test_window_gps_in_a_noise_free_world_returns_the_truth(method):
+    """--gps-keyframes window, exact images and an exact GPS at every frame: the trajectory is the
+    truth up to the registration (a similarity) within 1e-6 m; the registration itself leaves the
+    roll about the first straight free, hence the similarity."""
+    from fusion import make_strategy
+    from fusion.sequence import FusionPipeline, PipelineConfig, run_sequence
+
+    world = simulate(SimulationConfig.from_dict(NOISE_FREE))
+    pipeline = FusionPipeline(world.calibration, make_strategy(method),
+                              PipelineConfig(k=30, gps_keyframes="window", uncertainty=False))
+    result = run_sequence(pipeline, world)
+    assert (result.table()["status"] == "fused").sum() > 0.8 * world.measurements.n_keyframes
+    positions, truth = result.trajectory.positions, world.keyframe_groundtruth().positions
+    fitted = similarity_from_points(positions, truth).apply(positions)
+    assert np.abs(fitted - truth).max() < 1e-6
