@@ -128,6 +128,13 @@ def run(spec: RunSpec, scenario: Scenario, out: Path,
     return write_run(spec, scenario, result, out), result
 
 
+def rejected_step_fraction(rows) -> float | None:
+    """Of the fusion iterations of a run (keyframes.csv ``rows``: LM steps, EBA's E/U passes), the
+    fraction not kept; None for a method without fusion iterations."""
+    tried = int(rows["iterations"].sum())
+    return float(rows["rejected_steps"].sum() / tried) if tried else None
+
+
 def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Path) -> dict:
     """The four files of a run, with its errors against the GPS and the ground truth."""
     positions = result.trajectory.positions
@@ -148,6 +155,7 @@ def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Pa
         "statuses": result.statuses(), "pose_predicted": int(rows["pose_predicted"].sum()),
         "registrations": result.registrations, "measurements_hash": measurements_hash(scenario),
         "reprojection_rms_px": None if result.map is None else reprojection_rms(scenario, result.map),
+        "rejected_step_fraction": rejected_step_fraction(rows),
         **result.gps.info(), **result.extra, "versions": versions(),
     }
     if result.map is not None:

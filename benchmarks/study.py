@@ -278,6 +278,7 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
                 "wall_s": s["wall_s"], "time_per_keyframe_median_s": s["time_per_keyframe_s"]["median"],
                 "update_flatness": _flatness(s.get("update_seconds")),
                 "reprojection_rms_px": s.get("reprojection_rms_px"),
+                "rejected_step_fraction": s.get("rejected_step_fraction"),
                 "final_pass_s": (s.get("final_pass") or {}).get("seconds"),
                 "keyframes": s["keyframes"], "measurements_hash": s["measurements_hash"],
             })
@@ -386,6 +387,7 @@ def summary_table(rows: pd.DataFrame, resamples: int) -> pd.DataFrame:
             "mean_m_gps": group["m_gps"].mean(), "mean_image_ratio": group["image_ratio"].mean(),
             "mean_image_ratio_window": group["image_ratio_window"].mean(),
             "mean_reprojection_rms_px": pd.to_numeric(group["reprojection_rms_px"], errors="coerce").mean(),
+            "mean_rejected_step_fraction": pd.to_numeric(group["rejected_step_fraction"], errors="coerce").mean(),
             "median_time_per_keyframe_s": group["time_per_keyframe_median_s"].median(),
         })
     return pd.DataFrame(out)

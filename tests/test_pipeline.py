@@ -158,6 +158,18 @@ def test_image_error_of_fusion_stays_near_sfm(runs):
 
 
 @pytest.mark.slow
+def test_rejected_steps_are_counted(runs):
+    """keyframes.csv counts the fusion iterations not kept; summary.json their fraction (--damping warm's figure)."""
+    for method in ("uba", "iba", "eba"):
+        summary, out = runs[method]
+        rows = pd.read_csv(out / "keyframes.csv")
+        assert (rows["rejected_steps"] <= rows["iterations"]).all(), method
+        assert summary["rejected_step_fraction"] == pytest.approx(rows["rejected_steps"].sum() / rows["iterations"].sum())
+        assert 0.0 < summary["rejected_step_fraction"] < 1.0, method  # the paper's lambda = 1e-3 is often too small
+    assert runs["sfm"][0]["rejected_step_fraction"] is None
+
+
+@pytest.mark.slow
 def test_eba_statuses_and_alpha(runs):
     rows = pd.read_csv(runs["eba"][1] / "keyframes.csv")
     fused = rows[rows.status == "fused"]

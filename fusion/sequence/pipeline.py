@@ -79,6 +79,7 @@ class KeyframeReport:
     alpha: float = float("nan")  # EBA's alpha
     accepted: bool = False
     iterations: int = 0
+    rejected_steps: int = 0  # of those iterations, the trials not kept (e rose, or beyond e_t)
     gps_distance: float = float("nan")  # ||c(x*)||: SfM prediction to GPS before fusion (m)
     sigma_h: float = float("nan")  # 1-sigma horizontal position uncertainty under the image error (m)
     seconds: float = 0.0
@@ -436,6 +437,7 @@ class FusionPipeline:
             return
         report.accepted = result.accepted
         report.iterations = result.iterations
+        report.rejected_steps = sum(not r.accepted for r in result.trace)
         report.alpha = float("nan") if result.alpha is None else result.alpha
         report.rms = float(np.sqrt(result.e_final / n_obs))
         report.status = KeyframeStatus.FUSED if result.accepted else KeyframeStatus.REJECTED
