@@ -324,34 +324,37 @@ def _inverse3(V, d, out) -> bool:
 # path. Each kernel is inlined into one entry point per H (below), so that H is a constant for the
 # compiler and the block loops unroll (~25 % faster than with H a runtime value).
 @numba.njit(cache=True, inline="always")
+def _point_rows(H, Wd, block_row, by_point, lo, n, Vi, bp, p, Y, r):
+    """Point p's Y_a = W_a V_p^-1 for its n blocks (into Y), and r -= Y_a b_p."""
+    k = r.shape[1]
+    for q in range(n):
+        a = by_point[lo + q]
+        ra = block_row[a]
+        for i in range(H):
+            w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
+            y0 = w0 * Vi[0, 0] + w1 * Vi[1, 0] + w2 * Vi[2, 0]
+            y1 = w0 * Vi[0, 1] + w1 * Vi[1, 1] + w2 * Vi[2, 1]
+            y2 = w0 * Vi[0, 2] + w1 * Vi[1, 2] + w2 * Vi[2, 2]
+            Y[q, i, 0], Y[q, i, 1], Y[q, i, 2] = y0, y1, y2
+            for c in range(k):
+                r[ra + i, c] -= y0 * bp[p, 0, c] + y1 * bp[p, 1, c] + y2 * bp[p, 2, c]
+
+
+@numba.njit(cache=True, inline="always")
 def _eliminate(H, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
-    k = bc.shape[1]
     npt = V.shape[0]
     S = U.copy()
     for i in range(S.shape[0]):
         S[i, i] += d_red[i]
     r = bc.copy()
     V_inv = np.empty((npt, 3, 3))
-    views = 1
-    for p in range(npt):
-        views = max(views, point_ptr[p + 1] - point_ptr[p])
-    Y = np.empty((views, H, 3))
+    Y = np.empty((max(1, int(np.max(np.diff(point_ptr)))) if npt else 1, H, 3))  # Y_a of one point
     for p in range(npt):
         Vi = V_inv[p]
         if not _inverse3(V[p], d_pts[p], Vi):
             return S, r, V_inv, False
         lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
-        for q in range(n):
-            a = by_point[lo + q]
-            ra = block_row[a]
-            for i in range(H):
-                w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
-                y0 = w0 * Vi[0, 0] + w1 * Vi[1, 0] + w2 * Vi[2, 0]
-                y1 = w0 * Vi[0, 1] + w1 * Vi[1, 1] + w2 * Vi[2, 1]
-                y2 = w0 * Vi[0, 2] + w1 * Vi[1, 2] + w2 * Vi[2, 2]
-                Y[q, i, 0], Y[q, i, 1], Y[q, i, 2] = y0, y1, y2
-                for c in range(k):
-                    r[ra + i, c] -= y0 * bp[p, 0, c] + y1 * bp[p, 1, c] + y2 * bp[p, 2, c]
+        _point_rows(H, Wd, block_row, by_point, lo, n, Vi, bp, p, Y, r)
         for qa in range(n):  # blocks come in increasing row order: each pair once, above the diagonal
             a = by_point[lo + qa]
             ra = block_row[a]
@@ -367,6 +370,7 @@ def _eliminate(H, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp
                     for j in range(H):
                         S[ra + i, rb + j] -= y0 * Wd[b, j, 0] + y1 * Wd[b, j, 1] + y2 * Wd[b, j, 2]
     return S, r, V_inv, True
+
 
 @numba.njit(cache=True, inline="always")
 def _back_substitute(H, Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
@@ -395,31 +399,17 @@ def _back_substitute(H, Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
 @numba.njit(cache=True, inline="always")
 def _eliminate_blocks_kernel(H, S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
     """As ``_eliminate``, into the pair blocks ``S[slots[t]]`` of the sparse pattern."""
-    k = bc.shape[1]
     npt = V.shape[0]
     r = bc.copy()
     V_inv = np.empty((npt, 3, 3))
-    views = 1
-    for p in range(npt):
-        views = max(views, point_ptr[p + 1] - point_ptr[p])
-    Y = np.empty((views, H, 3))
+    Y = np.empty((max(1, int(np.max(np.diff(point_ptr)))) if npt else 1, H, 3))  # Y_a of one point
     t = 0
     for p in range(npt):
         Vi = V_inv[p]
         if not _inverse3(V[p], d_pts[p], Vi):
             return S, r, V_inv, False
         lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
-        for q in range(n):
-            a = by_point[lo + q]
-            ra = block_row[a]
-            for i in range(H):
-                w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
-                y0 = w0 * Vi[0, 0] + w1 * Vi[1, 0] + w2 * Vi[2, 0]
-                y1 = w0 * Vi[0, 1] + w1 * Vi[1, 1] + w2 * Vi[2, 1]
-                y2 = w0 * Vi[0, 2] + w1 * Vi[1, 2] + w2 * Vi[2, 2]
-                Y[q, i, 0], Y[q, i, 1], Y[q, i, 2] = y0, y1, y2
-                for c in range(k):
-                    r[ra + i, c] -= y0 * bp[p, 0, c] + y1 * bp[p, 1, c] + y2 * bp[p, 2, c]
+        _point_rows(H, Wd, block_row, by_point, lo, n, Vi, bp, p, Y, r)
         for qa in range(n):
             a = by_point[lo + qa]
             block = S[slots[t]]
