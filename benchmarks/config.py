@@ -1,11 +1,14 @@
-"""Configs of the benchmark side (TOML files), read into frozen dataclasses with one-line errors."""
+"""Configs of the benchmark side (TOML files), read into frozen dataclasses with one-line errors, and the
+result tables (CSV) that ``check`` compares."""
 
 from __future__ import annotations
 
 from dataclasses import fields, is_dataclass
+from pathlib import Path
 from typing import Any, Callable, TypeVar
 
 import numpy as np
+import pandas as pd
 
 from fusion import InputError
 from fusion.sequence.inputs import load_toml
@@ -90,3 +93,19 @@ def dataclass_from_dict(cls: type[T], data: Any, where: str, parsers: dict[str, 
         else:
             kwargs[name] = value
     return cls(**kwargs)
+
+
+def read_results(path: Path, kind: str, index: list[str], needed: tuple[str, ...] = ()) -> pd.DataFrame:
+    """A results CSV (``kind``: "runs.csv", "study summary.csv") indexed by ``index``; one-line
+    InputError if it is missing, unreadable or lacks those or the ``needed`` columns."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        frame = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not a {kind} ({str(exc).splitlines()[0]})") from None
+    missing = [c for c in [*index, *needed] if c not in frame.columns]
+    if missing:
+        raise InputError(f"{path}: no {', '.join(missing)} column(s): not a {kind}")
+    return frame.set_index(index if len(index) > 1 else index[0])

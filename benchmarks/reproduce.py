@@ -23,7 +23,7 @@ import pandas as pd
 
 from fusion import InputError
 
-from .config import dataclass_from_dict, list_of, load_toml
+from .config import dataclass_from_dict, list_of, load_toml, read_results
 from .parallel import RunJob, run_jobs
 from .runner import FUSION_METHODS, RunSpec, atomic_write, versions
 
@@ -309,19 +309,8 @@ RATIOS = ("m_2d", "max_2d")
 def check(runs_csv: Path, reference_csv: Path, rtol: float, atol: float, atol_ratio: float) -> list[str]:
     """Mismatches (one readable line each) between a runs.csv and a reference one; timing columns are
     ignored. Also the paper's qualitative claims that must survive any re-baseline."""
-    def load(path):
-        path = Path(path)
-        if not path.is_file():
-            raise InputError(f"{path}: no such file")
-        try:
-            frame = pd.read_csv(path)
-        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise InputError(f"{path}: not a runs.csv ({str(exc).splitlines()[0]})") from None
-        if "run" not in frame.columns:
-            raise InputError(f"{path}: no 'run' column: not a runs.csv")
-        return frame.set_index("run")
 
-    ours, ref = load(runs_csv), load(reference_csv)
+    ours, ref = (read_results(p, "runs.csv", ["run"]) for p in (runs_csv, reference_csv))
     problems = []
     for run in ref.index:
         if run not in ours.index:

@@ -40,7 +40,7 @@ from fusion.sequence.run import squared_reprojection_errors
 from fusion.sequence.scenario import read_scenario, write_scenario
 from fusion.sequence.sfm import SfMMap
 
-from .config import dataclass_from_dict, list_of, load_toml
+from .config import dataclass_from_dict, list_of, load_toml, read_results
 from .parallel import RunJob, Task, run_after
 from .runner import BASELINES, FUSION_METHODS, METHODS, RunSpec, atomic_write, versions
 
@@ -479,19 +479,8 @@ RATIOS = ("median_ratio",)
 def check_study(summary_csv: Path, reference_csv: Path, rtol: float, atol: float, atol_ratio: float) -> list[str]:
     """Mismatches (one line each) between a study's summary.csv and a reference one: every row of
     the reference present, n and the failure rate equal, the medians and means within tolerance."""
-    def load(path: Path) -> pd.DataFrame:
-        path = Path(path)
-        if not path.is_file():
-            raise InputError(f"{path}: no such file")
-        try:
-            frame = pd.read_csv(path)
-        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise InputError(f"{path}: not a study summary.csv ({str(exc).splitlines()[0]})") from None
-        if not {"drive", "method", "k", "n"} <= set(frame.columns):
-            raise InputError(f"{path}: no drive, method, k, n columns: not a study summary.csv")
-        return frame.set_index(["drive", "method", "k"])
 
-    ours, ref = load(summary_csv), load(reference_csv)
+    ours, ref = (read_results(p, "study summary.csv", ["drive", "method", "k"], ("n",)) for p in (summary_csv, reference_csv))
     problems = []
     for key in ref.index:
         name = "/".join(map(str, key))
