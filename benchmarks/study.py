@@ -276,7 +276,7 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
                 "diverged": bool(map_resets > 0 or (t["max"] is not None and t["max"] > DIVERGED_M)),
                 "rejected": int(s["statuses"].get("rejected", 0)),
                 "wall_s": s["wall_s"], "time_per_keyframe_median_s": s["time_per_keyframe_s"]["median"],
-                "update_flatness": _flatness(s.get("update_seconds")),
+                "update_flatness": _flatness(s.get("update_seconds"), spec.k),
                 "reprojection_rms_px": s.get("reprojection_rms_px"),
                 "rejected_step_fraction": s.get("rejected_step_fraction"),
                 "final_pass_s": (s.get("final_pass") or {}).get("seconds"),
@@ -311,11 +311,13 @@ def _window_ratio(runs: dict[str, Path], spec: RunSpec, keyframes: pd.DataFrame)
     return float(ratio.mean()) if len(ratio) else np.nan
 
 
-def _flatness(update_seconds: list[float] | None) -> float:
-    """Median update time of the last tenth of a drive over that of the second tenth (a smoother)."""
-    if not update_seconds or len(update_seconds) < 20:
+def _flatness(update_seconds: list[float] | None, k: int) -> float:
+    """A smoother's median update time over the last tenth of a drive over that of its second tenth,
+    once its window is full (the first k updates, while the window fills, are left out: on a short
+    drive they would be the whole second tenth)."""
+    if not update_seconds or len(update_seconds) < k + 20:
         return np.nan
-    u = np.asarray(update_seconds)
+    u = np.asarray(update_seconds)[k:]
     n = len(u) // 10
     return float(np.median(u[-n:]) / np.median(u[n:2 * n]))
 

@@ -135,10 +135,14 @@ def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame
             for v in variants:
                 parts += [verdict_line(paired, drive, v, "gps", k1), verdict_line(paired, drive, v, "isam2", k1),
                           verdict_line(paired, drive, v, v.split("+")[0], k1)]
-    flat = rows[rows.method == "isam2-window"]["update_flatness"].dropna()
+    flat = rows[rows.method == "isam2-window"].dropna(subset=["update_flatness"])
     if len(flat):
-        parts += ["", f"isam2-window update time, median of the last tenth of a drive over the second tenth: "
-                  f"median {flat.median():.2f}, max {flat.max():.2f} over {len(flat)} runs.", ""]
+        parts += ["", "isam2-window update time, median of the last tenth of a drive over that of the second "
+                  "tenth, once the window is full (its first k updates left out):", ""]
+        for drive, group in flat.groupby("drive", sort=False):
+            f = group["update_flatness"]
+            parts.append(f"- {drive}: median {f.median():.2f}, max {f.max():.2f} over {len(f)} runs")
+        parts.append("")
     if sweep is not None:
         parts += ["## The weight question: the baselines' GPS sigma", "",
                   "EBA takes no weight; iSAM2, the fixed-lag window and the EKF take a GPS sigma that a user "
