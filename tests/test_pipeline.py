@@ -125,6 +125,39 @@ def test_local_ba_never_increases_e(drive):
     assert all(b <= a for a, b in zip(errors, errors[1:]))
 
 
+def test_a_window_with_a_min_depth_leaves_out_points_drawn_into_a_camera(drive):
+    """min_depth (the global pass's): the observations of a point nearer than that to a camera are
+    left out, and a point then seen once leaves the window; every other observation stays."""
+    from gtsam.symbol_shorthand import L, X
+
+    from fusion.sequence.sfm import IncrementalSfM
+
+    m = drive.measurements
+    bounds = np.searchsorted(m.obs_keyframe, np.arange(m.n_keyframes + 1))
+    sfm = IncrementalSfM(drive.calibration)
+    for j in range(30):
+        sfm.add_keyframe(m.keyframe_time[j], m.obs_track[bounds[j]:bounds[j + 1]], m.obs_uv[bounds[j]:bounds[j + 1]])
+    free, camera = np.flatnonzero(sfm.posed[:30]), 29  # the whole map: every point seen twice at least
+    plain = sfm.window(free, free)
+    keys, n_obs = np.unique(plain.factors.point_keys, return_counts=True)
+    seen = dict(zip(keys.tolist(), n_obs.tolist()))
+    in_camera = set(plain.factors.point_keys[plain.factors.pose_keys == X(camera)].tolist())
+    twice = next(p for p in plain.points if seen[L(int(p))] == 2 and L(int(p)) in in_camera)
+    often = next(p for p in plain.points if seen[L(int(p))] >= 4 and L(int(p)) in in_camera)
+    for p in (twice, often):  # drawn to 1 cm before the camera (unregistered: keyframes 0.3 apart)
+        sfm.points[p] = sfm.t[camera] + sfm.R[camera][:, 2] * 0.01
+    near = sfm.window(free, free, min_depth=0.5)
+    assert twice not in near.points and often in near.points
+    state, cam, q = near.state, near.model.obs_camera, near.model.obs_point
+    depth = np.einsum("nji,nj->ni", state.R[cam], state.points[q] - state.t[cam])[:, 2]
+    assert depth.min() > 0.5
+    _, n_near = np.unique(near.factors.point_keys, return_counts=True)
+    assert n_near.min() >= 2
+    assert len(plain.factors) - len(near.factors) <= seen[L(int(twice))] + seen[L(int(often))]
+    again = sfm.window(free, free, min_depth=0.0)
+    np.testing.assert_array_equal(again.factors.point_keys, plain.factors.point_keys)
+
+
 @pytest.mark.slow
 def test_every_method_end_to_end(runs, drive):
     n = drive.measurements.n_keyframes
@@ -205,9 +238,11 @@ def test_the_global_pass_keeps_e_below_e_t(drive, method):
     result = run_sequence(pipeline, drive)
     final = result.extra["final_pass"]
     assert final["keyframes"] >= 0.9 * drive.measurements.n_keyframes and final["gps_keys"] > 50
-    if final["accepted"]:
-        assert final["e_ratio"] < final["e_t_ratio"] == pytest.approx(1.05**2)
-        assert final["gps_distance_rms_final_m"] < final["gps_distance_rms_start_m"]
+    assert final["accepted"], final["reason"]
+    assert final["e_ratio"] < final["e_t_ratio"] == pytest.approx(1.05**2)
+    assert final["gps_distance_rms_final_m"] < 0.95 * final["gps_distance_rms_start_m"]
+    if method == "eba":  # at least one E-iteration: the constraint moved the map
+        assert final["alpha"] < 1.0
 
 
 @pytest.mark.slow

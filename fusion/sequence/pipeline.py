@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 
 WARM_LAMBDA = (1e-6, 1e2)  # the clamp of a warm-started lambda ("warm" damping)
 GLOBAL_ITERATIONS = 10  # iterations of the "global" pass (It_max of the window BAs is 4)
+GLOBAL_MIN_DEPTH = 1.0  # m: the global pass leaves out observations nearer than this (IncrementalSfM.window)
 
 
 class KeyframeStatus(str, Enum):
@@ -230,13 +231,14 @@ class FusionPipeline:
     def _global_pass(self) -> None:
         """One constrained BA of the pipeline's strategy over the whole current map (beyond the paper):
         every keyframe with a GPS fix the gate accepted in c, e the reprojection error of every kept
-        observation, e_t = e_t_ratio e(x*) with x* the map at the end of the sequence. The reduced
+        observation (but the few of points drawn into a camera, nearer than ``GLOBAL_MIN_DEPTH``),
+        e_t = e_t_ratio e(x*) with x* the map at the end of the sequence. The reduced
         camera system of a sequence is a narrow band: it is solved sparse (``normal.DENSE_LIMIT``)."""
         t0 = time.perf_counter()
         sfm = self.sfm
         free = np.array([i for i in range(sfm.base, sfm.n_keyframes) if sfm.posed[i]])
         try:
-            window = sfm.window(free, free)
+            window = sfm.window(free, free, min_depth=GLOBAL_MIN_DEPTH)
         except SfMFailure as exc:
             log.warning("global pass skipped: %s", exc)
             return

@@ -211,9 +211,14 @@ class IncrementalSfM:
         self.t[first_keyframe:] = similarity.apply(self.t[first_keyframe:])
         self.points[first_point:] = similarity.apply(self.points[first_point:])
 
-    def window(self, free: np.ndarray, observers: np.ndarray | None = None) -> MapWindow:
+    def window(self, free: np.ndarray, observers: np.ndarray | None = None, min_depth: float = 0.0) -> MapWindow:
         """The BA over keyframes ``free`` with the points they observe (inliers), these points'
-        observations in ``observers`` too (fixed poses) and in every other keyframe of ``free``."""
+        observations in ``observers`` too (fixed poses) and in every other keyframe of ``free``.
+
+        ``min_depth`` > 0 leaves out the observations of points nearer than that to the camera, and
+        the points then seen fewer than twice: a point that an earlier BA drew into a camera's centre
+        (depth ~1 mm, image residual still small) puts ~1e18 into the hessian and swamps a solve
+        over the whole map (docs/facts.md)."""
         free = np.asarray(free)
         observers = free if observers is None else np.asarray(observers)
         pts = np.unique(np.concatenate([self.obs[k].point[(self.obs[k].point >= 0) & self.obs[k].inlier]
@@ -222,22 +227,23 @@ class IncrementalSfM:
         in_window = np.zeros(len(self.points), bool)
         in_window[pts] = True
         cam_idx, pt_idx, uv = [], [], []
-        used_fixed = []
         for k in np.union1d(free, observers):
             o = self.obs[k]
             sel = np.flatnonzero(o.inlier & (o.point >= 0))
             sel = sel[in_window[o.point[sel]]]
-            if len(sel) == 0:
-                continue
+            if min_depth > 0 and len(sel):
+                sel = sel[self._reprojection(np.full(len(sel), k), self.points[o.point[sel]], o.uv[sel])[1] > min_depth]
             cam_idx.append(np.full(len(sel), k))
             pt_idx.append(o.point[sel])
             uv.append(o.uv[sel])
-            if k not in free:
-                used_fixed.append(k)
-        if not cam_idx:  # e.g. a pose predicted while turning in place, with nothing triangulated
-            raise SfMFailure(f"keyframes {free[0]}-{free[-1]}: no reconstructed point in view, no BA possible")
         cam_idx, pt_idx, uv = np.concatenate(cam_idx), np.concatenate(pt_idx), np.concatenate(uv)
-        fixed = np.array(sorted(used_fixed), int)
+        if min_depth > 0:  # the points still seen twice, and their observations
+            seen = np.bincount(pt_idx, minlength=len(self.points)) >= 2
+            pts, keep = pts[seen[pts]], seen[pt_idx]
+            cam_idx, pt_idx, uv = cam_idx[keep], pt_idx[keep], uv[keep]
+        if not len(cam_idx):  # e.g. a pose predicted while turning in place, with nothing triangulated
+            raise SfMFailure(f"keyframes {free[0]}-{free[-1]}: no reconstructed point in view, no BA possible")
+        fixed = np.setdiff1d(np.unique(cam_idx), free)
         cams = np.r_[free, fixed]
         cam_keys, pt_keys = _keys(X, cams), _keys(L, pts)
         factors = ProjectionFactors(_keys(X, cam_idx), _keys(L, pt_idx), uv,
