@@ -6,7 +6,24 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from gtsam.examples import SFMdata
+from gtsam.symbol_shorthand import L, X
+
 from fusion import EBA, IBA, UBA, FusionProblem, minimise
+
+GPS_PULL = np.array([1.0, -0.5, 0.3])  # m: where the examples on GTSAM's SFMExample scene put the GPS
+
+
+def sfm_example_scene(landmarks: bool = True) -> tuple[list, list[gtsam.Pose3], gtsam.Values]:
+    """GTSAM's SFMExample scene: eight poses X(i) on a circle around a cube of landmarks L(j); the
+    points, the poses and the true values (poses, and the landmarks if ``landmarks``)."""
+    points, poses = SFMdata.createPoints(), SFMdata.createPoses()
+    truth = gtsam.Values()
+    for i, pose in enumerate(poses):
+        truth.insert(X(i), pose)
+    for j, point in enumerate(points if landmarks else []):
+        truth.insert(L(j), point)
+    return points, poses, truth
 
 
 def fuse(title: str, graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, fixed: set[int], key: int,

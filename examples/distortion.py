@@ -6,10 +6,9 @@ SFMExample scene seen through a distorting lens.
 
 import gtsam
 import numpy as np
-from gtsam.examples import SFMdata
 from gtsam.symbol_shorthand import L, X
 
-from common import arguments, fuse, perturbed
+from common import GPS_PULL, arguments, fuse, perturbed, sfm_example_scene
 
 
 def build() -> dict:
@@ -17,19 +16,16 @@ def build() -> dict:
     rng = np.random.default_rng(1)
     K = gtsam.Cal3DS2(50.0, 50.0, 0.0, 50.0, 50.0, -0.1, 0.01, 0.001, -0.001)
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
-    points, poses = SFMdata.createPoints(), SFMdata.createPoses()
-    graph, truth = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    points, poses, truth = sfm_example_scene()
+    graph = gtsam.NonlinearFactorGraph()
     for i, pose in enumerate(poses):
-        truth.insert(X(i), pose)
         camera = gtsam.PinholeCameraCal3DS2(pose, K)
         for j, point in enumerate(points):
             graph.add(gtsam.GenericProjectionFactorCal3DS2(camera.project(point) + rng.normal(0.0, 1.0, 2), noise,
                                                            X(i), L(j), K))
-    for j, point in enumerate(points):
-        truth.insert(L(j), point)
     start = perturbed(truth, rng, [X(i) for i in range(2, len(poses))] + [L(j) for j in range(len(points))])
     return arguments("distorted projection factors", graph, start, {X(0), X(1)}, X(len(poses) - 1),
-                     poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+                     poses[-1].translation() + GPS_PULL)
 
 
 def main() -> None:

@@ -6,10 +6,9 @@ a circle around a cube of landmarks, the newest camera pulled to a GPS 1 m off.
 
 import gtsam
 import numpy as np
-from gtsam.examples import SFMdata
 from gtsam.symbol_shorthand import L, X
 
-from common import arguments, fuse, perturbed
+from common import GPS_PULL, arguments, fuse, perturbed, sfm_example_scene
 
 
 def build() -> dict:
@@ -17,21 +16,18 @@ def build() -> dict:
     rng = np.random.default_rng(0)
     K = gtsam.Cal3_S2(50.0, 50.0, 0.0, 50.0, 50.0)
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
-    points, poses = SFMdata.createPoints(), SFMdata.createPoses()
-    graph, truth = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    points, poses, truth = sfm_example_scene()
+    graph = gtsam.NonlinearFactorGraph()
     for i, pose in enumerate(poses):
-        truth.insert(X(i), pose)
         camera = gtsam.PinholeCameraCal3_S2(pose, K)
         for j, point in enumerate(points):
             uv = camera.project(point) + rng.normal(0.0, 1.0, 2)
             graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, X(i), L(j), K))
-    for j, point in enumerate(points):
-        truth.insert(L(j), point)
     fixed = {X(0), X(1)}  # the gauge, scale included
     start = perturbed(truth, rng, [X(i) for i in range(2, len(poses))] + [L(j) for j in range(len(points))])
     newest = X(len(poses) - 1)
     return arguments("projection factors", graph, start, fixed, newest,
-                     poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+                     poses[-1].translation() + GPS_PULL)
 
 
 def main() -> None:

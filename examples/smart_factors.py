@@ -5,10 +5,9 @@
 
 import gtsam
 import numpy as np
-from gtsam.examples import SFMdata
 from gtsam.symbol_shorthand import X
 
-from common import arguments, fuse, perturbed
+from common import GPS_PULL, arguments, fuse, perturbed, sfm_example_scene
 
 
 def build() -> dict:
@@ -16,10 +15,8 @@ def build() -> dict:
     rng = np.random.default_rng(3)
     K = gtsam.Cal3_S2(50.0, 50.0, 0.0, 50.0, 50.0)
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
-    points, poses = SFMdata.createPoints(), SFMdata.createPoses()
-    graph, truth = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for i, pose in enumerate(poses):
-        truth.insert(X(i), pose)
+    points, poses, truth = sfm_example_scene(landmarks=False)
+    graph = gtsam.NonlinearFactorGraph()
     for point in points:
         factor = gtsam.SmartProjectionPoseFactorCal3_S2(noise, K)
         for i, pose in enumerate(poses):
@@ -27,7 +24,7 @@ def build() -> dict:
         graph.add(factor)
     start = perturbed(truth, rng, [X(i) for i in range(2, len(poses))])
     return arguments("smart projection factors", graph, start, {X(0), X(1)}, X(len(poses) - 1),
-                     poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+                     poses[-1].translation() + GPS_PULL)
 
 
 def main() -> None:

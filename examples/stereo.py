@@ -5,10 +5,9 @@
 
 import gtsam
 import numpy as np
-from gtsam.examples import SFMdata
 from gtsam.symbol_shorthand import L, X
 
-from common import arguments, fuse, perturbed
+from common import GPS_PULL, arguments, fuse, perturbed, sfm_example_scene
 
 
 def build() -> dict:
@@ -16,19 +15,16 @@ def build() -> dict:
     rng = np.random.default_rng(2)
     K = gtsam.Cal3_S2Stereo(50.0, 50.0, 0.0, 50.0, 50.0, 0.5)
     noise = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
-    points, poses = SFMdata.createPoints(), SFMdata.createPoses()
-    graph, truth = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    points, poses, truth = sfm_example_scene()
+    graph = gtsam.NonlinearFactorGraph()
     for i, pose in enumerate(poses):
-        truth.insert(X(i), pose)
         camera = gtsam.StereoCamera(pose, K)
         for j, point in enumerate(points):
             uvw = camera.project(point).vector() + rng.normal(0.0, 1.0, 3)
             graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(*uvw), noise, X(i), L(j), K))
-    for j, point in enumerate(points):
-        truth.insert(L(j), point)
     start = perturbed(truth, rng, [X(i) for i in range(1, len(poses))] + [L(j) for j in range(len(points))])
     return arguments("stereo factors", graph, start, {X(0)}, X(len(poses) - 1),
-                     poses[-1].translation() + np.array([1.0, -0.5, 0.3]))
+                     poses[-1].translation() + GPS_PULL)
 
 
 def main() -> None:
