@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import Protocol, Union
 
 import gtsam
+import numba
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial.transform import Rotation
@@ -231,6 +232,107 @@ def position_kind(values: gtsam.Values, key: int, dim: int) -> PositionKind | No
     return None
 
 
+@dataclass(frozen=True)
+class _GraphLayout:
+    our_col: np.ndarray  # GTSAM's Jacobian column -> ours (-1: a fixed key's), then b's
+    pose_of: np.ndarray  # a pose translation column -> the pose's index in ``poses`` (else -1)
+    pose_base: np.ndarray  # each pose's first translation column (ours)
+    poses: list[int]
+    w_indptr: np.ndarray
+    w_indices: np.ndarray
+    blocks: PointBlocks
+
+
+@numba.njit(cache=True)
+def _accumulate_normal_equations(i, j, s, n_rows, our_col, pose_of, pose_base, R, nr, npt, w_indptr, w_indices,
+                                 dense):
+    """H = 2 J^T J and g = 2 J^T E from GTSAM's triplets (row, column, value; the last column is b =
+    -E), in one pass over the rows: each row charted (the translation columns of pose p: J_u[c] =
+    sum_a J_v[a] R_p[c, a]) and its outer products added to U (dense, or as COO entries), to W's
+    blocks and to V. A row meets at most one point (``GraphModel`` eliminates points that share no
+    factor)."""
+    n_ours = nr + 3 * npt
+    b_col = len(our_col) - 1
+    row_ptr = np.zeros(n_rows + 1, np.int64)  # the triplets bucketed by row (GTSAM emits them by key)
+    for t in range(len(i)):
+        row_ptr[i[t] + 1] += 1
+    row_ptr = np.cumsum(row_ptr)
+    order = np.empty(len(i), np.int64)
+    fill = row_ptr[:-1].copy()
+    for t in range(len(i)):
+        order[fill[i[t]]] = t
+        fill[i[t]] += 1
+    U = np.zeros((nr, nr) if dense else (0, 0))
+    n_coo = 0
+    if not dense:
+        for r in range(n_rows):
+            n = row_ptr[r + 1] - row_ptr[r] + 2 * 3  # a translation entry may widen to three
+            n_coo += n * n
+    u_rows, u_cols, u_vals = np.empty(n_coo, np.int64), np.empty(n_coo, np.int64), np.empty(n_coo)
+    n_coo = 0
+    W = np.zeros((len(w_indices), 1, 3))
+    V = np.zeros((npt, 3, 3))
+    g = np.zeros(n_ours)
+    slot = np.full(n_ours, -1, np.int64)  # our column -> its place in the current row
+    cols = np.empty(n_ours, np.int64)
+    vals = np.empty(n_ours)
+    for r in range(n_rows):
+        n, e = 0, 0.0
+        for q in range(row_ptr[r], row_ptr[r + 1]):
+            t = order[q]
+            col = j[t]
+            if col == b_col:
+                e = -s[t]
+                continue
+            ours = our_col[col]
+            if ours < 0:  # a fixed key's column
+                continue
+            p = pose_of[col]
+            width = 1 if p < 0 else 3
+            for c in range(width):
+                oc = ours if p < 0 else pose_base[p] + c
+                v = s[t] if p < 0 else s[t] * R[p, c, ours - pose_base[p]]
+                if slot[oc] < 0:
+                    slot[oc] = n
+                    cols[n] = oc
+                    vals[n] = 0.0
+                    n += 1
+                vals[slot[oc]] += v
+        point, n_red = -1, 0  # the row's reduced entries first, then its point's (at most three)
+        for m in range(n):
+            slot[cols[m]] = -1
+            g[cols[m]] += 2.0 * vals[m] * e
+        for m in range(n):
+            if cols[m] < nr:
+                cols[n_red], cols[m] = cols[m], cols[n_red]
+                vals[n_red], vals[m] = vals[m], vals[n_red]
+                n_red += 1
+        if n_red < n:
+            point = (cols[n_red] - nr) // 3
+            for a in range(n_red, n):
+                for b in range(n_red, n):
+                    V[point, cols[a] - nr - 3 * point, cols[b] - nr - 3 * point] += 2.0 * vals[a] * vals[b]
+        for a in range(n_red):
+            ca, va = cols[a], vals[a]
+            for b in range(n_red):
+                if dense:
+                    U[ca, cols[b]] += 2.0 * va * vals[b]
+                else:
+                    u_rows[n_coo], u_cols[n_coo], u_vals[n_coo] = ca, cols[b], 2.0 * va * vals[b]
+                    n_coo += 1
+            if point >= 0:  # W's block (row ca, this point), among the row's sorted partners
+                lo, hi = w_indptr[ca], w_indptr[ca + 1]
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if w_indices[mid] < point:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                for b in range(n_red, n):
+                    W[lo, 0, cols[b] - nr - 3 * point] += 2.0 * va * vals[b]
+    return U, u_rows[:n_coo], u_cols[:n_coo], u_vals[:n_coo], W, V, g
+
+
 class GraphModel:
     """e(x) = 2 * graph.error(x) for any GTSAM graph, linearised by GTSAM."""
 
@@ -256,6 +358,7 @@ class GraphModel:
             fkeys = [int(k) for k in factor.keys()]
             for k in fkeys:
                 neighbours[k].update(fkeys)
+        self._neighbours = neighbours
         eliminated: list[int] = []
         chosen: set[int] = set()
         for k in free:
@@ -305,58 +408,52 @@ class GraphModel:
         return values
 
     @cached_property
-    def _chart_pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int], np.ndarray]:
-        """The fixed part of ``_chart``: GTSAM's column and ours of every unknown (the identity), and
-        where each pose's 3 x 3 translation block goes (its 9 entries replace 3 of the identity's)."""
-        gtsam_cols, our_cols, poses, block_rows, block_cols = [], [], [], [], []
+    def _layout(self) -> "_GraphLayout":
+        """Where each of GTSAM's Jacobian columns goes in ours, and W's block pattern (every reduced
+        row against every point a factor couples it with): fixed for the graph."""
+        n_cols = self._gtsam_columns
+        our_col = np.full(n_cols + 1, -1, np.int64)  # GTSAM column -> ours (-1: a fixed key's; last: b)
+        pose_of = np.full(n_cols + 1, -1, np.int64)  # a pose translation column: its pose's index
+        poses = [k for k in self.reduced_keys if self._is_pose[k]]
+        pose_index = {k: i for i, k in enumerate(poses)}
         for k, ours in self._our_offset.items():
             base, d = self._gtsam_offset[k], self._dims[k]
-            keep = np.arange(d)
+            our_col[base:base + d] = ours + np.arange(d)
             if self._is_pose[k]:
-                keep = keep[(keep < 3) | (keep >= 6)]
-                poses.append(k)
-                r, c = np.meshgrid(np.arange(3, 6), np.arange(3, 6), indexing="ij")
-                block_rows.append(base + r.ravel())
-                block_cols.append(ours + c.ravel())
-            gtsam_cols.append(base + keep)
-            our_cols.append(ours + keep)
-        blocks = np.concatenate(block_rows + [np.zeros(0, int)]), np.concatenate(block_cols + [np.zeros(0, int)])
-        return np.concatenate(gtsam_cols), np.concatenate(our_cols), blocks[0], poses, blocks[1]
-
-    def _chart(self, values: gtsam.Values) -> sp.csr_matrix:
-        """T with xi_gtsam = T xi_ours: identity, except v = R^T u for the translation of a pose."""
-        gtsam_cols, our_cols, block_rows, poses, block_cols = self._chart_pattern
-        rotations = np.array([self.rotation(values, k).T for k in poses]).reshape(-1)
-        n = sum(self._dims[k] for k in self._our_offset)
-        return sp.csr_matrix((np.r_[np.ones(len(gtsam_cols)), rotations],
-                              (np.r_[gtsam_cols, block_rows], np.r_[our_cols, block_cols])),
-                             shape=(self._gtsam_columns, n))
+                pose_of[base + 3:base + 6] = pose_index[k]
+        point_index = {k: i for i, k in enumerate(self.point_keys)}
+        rows, cols = [], []
+        for k in self.reduced_keys:
+            partners = sorted(point_index[p] for p in self._neighbours[k] if p in point_index)
+            for r in self._our_offset[k] + np.arange(self._dims[k]):
+                rows += [r] * len(partners)
+                cols += partners
+        w_indptr = np.searchsorted(np.asarray(rows, np.int64), np.arange(self.nr + 1))
+        w_indices = np.asarray(cols, np.int64)
+        W = sp.bsr_matrix((np.zeros((len(w_indices), 1, 3)), w_indices, w_indptr), shape=(self.nr, 3 * len(point_index)))
+        pose_base = np.array([self._our_offset[k] + 3 for k in poses], np.int64)
+        return _GraphLayout(our_col, pose_of, pose_base, poses, w_indptr, w_indices, PointBlocks.of(W, len(point_index)))
 
     def linearize(self, values: gtsam.Values) -> NormalEquations:
+        """GTSAM linearises (whitened Jacobian triplets); one compiled pass over its rows charts them
+        (a pose's translation columns times R^T: v = R^T u) and accumulates H = 2 J^T J straight into
+        U, W's fixed block pattern and V, and g = 2 J^T E. (A scipy.sparse J^T J took 3x longer.)"""
+        layout = self._layout
         triplets = self.graph.linearize(values).sparseJacobian_()
-        i, j, s = triplets[0].astype(int) - 1, triplets[1].astype(int) - 1, triplets[2]
-        m = int(i.max()) + 1 if len(i) else 0
-        is_b = j == self._gtsam_columns
-        A = sp.csr_matrix((s[~is_b], (i[~is_b], j[~is_b])), shape=(m, self._gtsam_columns))
-        E = -np.bincount(i[is_b], s[is_b], minlength=m)  # GTSAM linearises as A dx - b, b = -E
-        J = (A @ self._chart(values)).tocsc()
-        H = (J.T @ J).tocsr()
-        H.data *= 2.0  # H = 2 J^T J (in place: no second copy of H)
-        g = 2.0 * (J.T @ E)
-        nr = self.nr
-        npt = len(self.point_keys)
-        Hpp = H[nr:, nr:]
-        V = np.zeros((npt, 3, 3))
-        base = 3 * np.arange(npt)
-        for a in range(3):
-            for b in range(3):
-                V[:, a, b] = Hpp.diagonal(b - a)[base + min(a, b)] if npt else 0.0
-        U = H[:nr, :nr]
-        W = sp.bsr_matrix(H[:nr, nr:].tocsr(), blocksize=(1, 3))
-        if nr > DENSE_LIMIT:  # a large graph: U stays sparse, the reduced system is banded
-            return NormalEquations(U=U.tocsr(), W=W, V=V, g=Step(g[:nr], g[nr:].reshape(-1, 3)),
-                                   blocks=PointBlocks.of(W, npt, U))
-        return NormalEquations(U=U.toarray(), W=W, V=V, g=Step(g[:nr], g[nr:].reshape(-1, 3)))
+        i, j = triplets[0].astype(np.int64) - 1, triplets[1].astype(np.int64) - 1
+        n_rows = int(i.max()) + 1 if len(i) else 0
+        R = np.array([self.rotation(values, k) for k in layout.poses]).reshape(-1, 3, 3)
+        nr, npt = self.nr, len(self.point_keys)
+        dense = nr <= DENSE_LIMIT
+        U, u_rows, u_cols, u_vals, W_data, V, g = _accumulate_normal_equations(
+            i, j, triplets[2], n_rows, layout.our_col, layout.pose_of, layout.pose_base, R, nr, npt,
+            layout.w_indptr, layout.w_indices, dense)
+        W = sp.bsr_matrix((W_data, layout.w_indices, layout.w_indptr), shape=(nr, 3 * npt))
+        gs = Step(g[:nr], g[nr:].reshape(-1, 3))
+        if not dense:  # a large graph: U stays sparse, the reduced system is banded
+            U_sparse = sp.csr_matrix((u_vals, (u_rows, u_cols)), shape=(nr, nr))
+            return NormalEquations(U=U_sparse, W=W, V=V, g=gs, blocks=PointBlocks.of(W, npt, U_sparse))
+        return NormalEquations(U=U, W=W, V=V, g=gs, blocks=layout.blocks)
 
     def retract(self, values: gtsam.Values, step: Step) -> gtsam.Values:
         delta = gtsam.VectorValues()
