@@ -270,7 +270,8 @@ def _accumulate_normal_equations(i, j, s, n_rows, our_col, pose_of, pose_base, R
             n_coo += n * n
     u_rows, u_cols, u_vals = np.empty(n_coo, np.int64), np.empty(n_coo, np.int64), np.empty(n_coo)
     n_coo = 0
-    W = np.zeros((len(w_indices), 1, 3))
+    H = nr // (len(w_indptr) - 1) if nr else 1  # W's block height
+    W = np.zeros((len(w_indices), H, 3))
     V = np.zeros((npt, 3, 3))
     g = np.zeros(n_ours)
     slot = np.full(n_ours, -1, np.int64)  # our column -> its place in the current row
@@ -320,8 +321,8 @@ def _accumulate_normal_equations(i, j, s, n_rows, our_col, pose_of, pose_base, R
                 else:
                     u_rows[n_coo], u_cols[n_coo], u_vals[n_coo] = ca, cols[b], 2.0 * va * vals[b]
                     n_coo += 1
-            if point >= 0:  # W's block (row ca, this point), among the row's sorted partners
-                lo, hi = w_indptr[ca], w_indptr[ca + 1]
+            if point >= 0:  # W's block (row ca, this point), among the block row's sorted partners
+                lo, hi = w_indptr[ca // H], w_indptr[ca // H + 1]
                 while lo < hi:
                     mid = (lo + hi) // 2
                     if w_indices[mid] < point:
@@ -329,7 +330,7 @@ def _accumulate_normal_equations(i, j, s, n_rows, our_col, pose_of, pose_base, R
                     else:
                         hi = mid
                 for b in range(n_red, n):
-                    W[lo, 0, cols[b] - nr - 3 * point] += 2.0 * va * vals[b]
+                    W[lo, ca % H, cols[b] - nr - 3 * point] += 2.0 * va * vals[b]
     return U, u_rows[:n_coo], u_cols[:n_coo], u_vals[:n_coo], W, V, g
 
 
@@ -422,15 +423,18 @@ class GraphModel:
             if self._is_pose[k]:
                 pose_of[base + 3:base + 6] = pose_index[k]
         point_index = {k: i for i, k in enumerate(self.point_keys)}
+        # W's blocks: (6, 3) if every reduced unknown is a 6-dof pose (the compiled kernels for whole
+        # pose blocks), else (1, 3), one per reduced row
+        H = 6 if all(self._dims[k] == 6 for k in self.reduced_keys) else 1
         rows, cols = [], []
         for k in self.reduced_keys:
             partners = sorted(point_index[p] for p in self._neighbours[k] if p in point_index)
-            for r in self._our_offset[k] + np.arange(self._dims[k]):
+            for r in range(self._our_offset[k] // H, (self._our_offset[k] + self._dims[k]) // H):
                 rows += [r] * len(partners)
                 cols += partners
-        w_indptr = np.searchsorted(np.asarray(rows, np.int64), np.arange(self.nr + 1))
+        w_indptr = np.searchsorted(np.asarray(rows, np.int64), np.arange(self.nr // H + 1))
         w_indices = np.asarray(cols, np.int64)
-        W = sp.bsr_matrix((np.zeros((len(w_indices), 1, 3)), w_indices, w_indptr), shape=(self.nr, 3 * len(point_index)))
+        W = sp.bsr_matrix((np.zeros((len(w_indices), H, 3)), w_indices, w_indptr), shape=(self.nr, 3 * len(point_index)))
         pose_base = np.array([self._our_offset[k] + 3 for k in poses], np.int64)
         return _GraphLayout(our_col, pose_of, pose_base, poses, w_indptr, w_indices, PointBlocks.of(W, len(point_index)))
 
