@@ -1,7 +1,7 @@
 """Speed of one fusion window like the paper's (k = 40, ~600 matches per keyframe pair, tracks of
 at most 5 views, 640x352 camera, 1 px noise, oldest keyframes fixed).
 
-    python -m benchmarks.window_speed [--k 40] [--repeats 15] [--seed 2011]
+    python -m benchmarks.window_speed [--k 40] [--repeats 15] [--seed 2011] [--generic]
 
 Prints the median time of each strategy's ``refine`` and of ``gtsam.LevenbergMarquardtOptimizer``
 (4 iterations, the paper's lambda0 = 1e-3 with diagonal damping) on the same window with UBA's cost,
@@ -17,7 +17,7 @@ import gtsam
 import numpy as np
 
 from factors import gps_factor
-from fusion import EBA, IBA, UBA
+from fusion import EBA, IBA, UBA, FusionProblem
 
 from . import program
 from .window import make_window
@@ -57,6 +57,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--k", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--seed", type=int, default=2011)
+    parser.add_argument("--generic", action="store_true",
+                        help="also the generic path (GTSAM's own linearisation) on the same window")
     args = parser.parse_args(argv)
     program.start()
 
@@ -74,6 +76,12 @@ def main(argv: list[str] | None = None) -> None:
         uba_beta = result.beta if strategy.name == "uba" else uba_beta
         t = median_time(lambda: strategy.refine(problem), args.repeats)
         rows.append((strategy.name, t, result))
+    if args.generic:
+        generic = FusionProblem(problem.graph, problem.x_star_values, problem.gps, problem.fixed, fast_path=False)
+        for strategy in (UBA(), IBA(), EBA()):
+            result = strategy.refine(generic)
+            rows.append((strategy.name + " (generic)", median_time(lambda: strategy.refine(generic), args.repeats),
+                         result))
     t_gtsam = median_time(gtsam_uba_optimizer(problem, uba_beta, 4), max(3, args.repeats // 3))
 
     print(f"{'method':<28}{'median s':>10}{'vs GTSAM LM':>14}{'e/e*':>9}{'|c| m':>8}")
