@@ -344,8 +344,9 @@ def final_image_ratio(scenario, sfm_map: SfMMap | None, method_map: SfMMap | Non
         sq = squared_reprojection_errors(scenario, the_map, keyframe, track)
         return np.sqrt(np.bincount(keyframe, sq, n) / np.maximum(count, 1))
 
-    ratio = (rms(method_map) / rms(sfm_map))[count > 0]
-    ratio = ratio[np.isfinite(ratio)]
+    seen = count > 0
+    method_rms, sfm_rms = rms(method_map)[seen], rms(sfm_map)[seen]
+    ratio = method_rms[sfm_rms > 0] / sfm_rms[sfm_rms > 0]  # (an exact SfM keyframe has no ratio)
     return float(ratio.mean()) if len(ratio) else np.nan
 
 
