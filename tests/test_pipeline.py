@@ -125,9 +125,9 @@ def test_local_ba_never_increases_e(drive):
     assert all(b <= a for a, b in zip(errors, errors[1:]))
 
 
-def test_a_window_with_a_min_depth_leaves_out_points_drawn_into_a_camera(drive):
-    """min_depth (the global pass's): the observations of a point nearer than that to a camera are
-    left out, and a point then seen once leaves the window; every other observation stays."""
+def test_observations_of_points_drawn_into_a_camera_become_outliers(drive):
+    """drop_near_observations (before the global pass): the observations of a point nearer than
+    min_depth to a camera become outliers, a point then seen once dies; every other observation stays."""
     from gtsam.symbol_shorthand import L, X
 
     from fusion.sequence.sfm import IncrementalSfM
@@ -145,17 +145,18 @@ def test_a_window_with_a_min_depth_leaves_out_points_drawn_into_a_camera(drive):
     twice = next(p for p in plain.points if seen[L(int(p))] == 2 and L(int(p)) in in_camera)
     often = next(p for p in plain.points if seen[L(int(p))] >= 4 and L(int(p)) in in_camera)
     for p in (twice, often):  # drawn to 1 cm before the camera (unregistered: keyframes 0.3 apart)
-        sfm.points[p] = sfm.t[camera] + sfm.R[camera][:, 2] * 0.01
-    near = sfm.window(free, free, min_depth=0.5)
-    assert twice not in near.points and often in near.points
+        sfm.set_point(p, sfm.t[camera] + sfm.R[camera][:, 2] * 0.01)
+    dropped = sfm.drop_near_observations(free, 0.5)
+    near = sfm.window(free, free)
+    assert twice not in near.points and often in near.points and not sfm.alive[twice]
     state, cam, q = near.state, near.model.obs_camera, near.model.obs_point
     depth = np.einsum("nji,nj->ni", state.R[cam], state.points[q] - state.t[cam])[:, 2]
     assert depth.min() > 0.5
     _, n_near = np.unique(near.factors.point_keys, return_counts=True)
     assert n_near.min() >= 2
-    assert len(plain.factors) - len(near.factors) <= seen[L(int(twice))] + seen[L(int(often))]
-    again = sfm.window(free, free, min_depth=0.0)
-    np.testing.assert_array_equal(again.factors.point_keys, plain.factors.point_keys)
+    assert 2 <= dropped < seen[L(int(twice))] + seen[L(int(often))]
+    # the dropped observations, and the twice-seen point's other one if it was not near too
+    assert dropped <= len(plain.factors) - len(near.factors) <= dropped + 1
 
 
 @pytest.mark.slow

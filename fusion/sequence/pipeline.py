@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 WARM_LAMBDA = (1e-6, 1e2)  # the clamp of a warm-started lambda ("warm" damping)
 GLOBAL_ITERATIONS = 10  # iterations of the "global" pass (It_max of the window BAs is 4)
-GLOBAL_MIN_DEPTH = 1.0  # m: the global pass leaves out observations nearer than this (IncrementalSfM.window)
+GLOBAL_MIN_DEPTH = 1.0  # m: before the global pass, observations nearer than this become outliers
 
 
 class KeyframeStatus(str, Enum):
@@ -231,14 +231,15 @@ class FusionPipeline:
     def _global_pass(self) -> None:
         """One constrained BA of the pipeline's strategy over the whole current map (beyond the paper):
         every keyframe with a GPS fix the gate accepted in c, e the reprojection error of every kept
-        observation (but the few of points drawn into a camera, nearer than ``GLOBAL_MIN_DEPTH``),
-        e_t = e_t_ratio e(x*) with x* the map at the end of the sequence. The reduced
+        observation (the few of points drawn into a camera, nearer than ``GLOBAL_MIN_DEPTH``, made
+        outliers first), e_t = e_t_ratio e(x*) with x* the map at the end of the sequence. The reduced
         camera system of a sequence is a narrow band: it is solved sparse (``normal.DENSE_LIMIT``)."""
         t0 = time.perf_counter()
         sfm = self.sfm
         free = np.array([i for i in range(sfm.base, sfm.n_keyframes) if sfm.posed[i]])
         try:
-            window = sfm.window(free, free, min_depth=GLOBAL_MIN_DEPTH)
+            near = sfm.drop_near_observations(free, GLOBAL_MIN_DEPTH)
+            window = sfm.window(free, free)
         except SfMFailure as exc:
             log.warning("global pass skipped: %s", exc)
             return
@@ -257,7 +258,7 @@ class FusionPipeline:
         n_obs = len(window.factors)
         self.final_pass = {
             "strategy": strategy.name, "accepted": result.accepted, "iterations": result.iterations,
-            "keyframes": int(len(free)), "gps_keys": len(gps), "observations": n_obs,
+            "keyframes": int(len(free)), "gps_keys": len(gps), "observations": n_obs, "near_observations_dropped": near,
             "rms_px_start": float(np.sqrt(result.e_star / n_obs)), "rms_px_final": float(np.sqrt(result.e_final / n_obs)),
             "e_ratio": result.e_final / result.e_star, "e_t_ratio": result.e_t / result.e_star,
             "gps_distance_rms_start_m": result.gps_distance_star / np.sqrt(len(gps)),

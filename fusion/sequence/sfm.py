@@ -211,14 +211,29 @@ class IncrementalSfM:
         self.t[first_keyframe:] = similarity.apply(self.t[first_keyframe:])
         self.points[first_point:] = similarity.apply(self.points[first_point:])
 
-    def window(self, free: np.ndarray, observers: np.ndarray | None = None, min_depth: float = 0.0) -> MapWindow:
-        """The BA over keyframes ``free`` with the points they observe (inliers), these points'
-        observations in ``observers`` too (fixed poses) and in every other keyframe of ``free``.
+    def drop_near_observations(self, keyframes: np.ndarray, min_depth: float) -> int:
+        """Make outliers of the observations, in ``keyframes``, of points nearer than ``min_depth`` to
+        the camera, and let die the points so left with fewer than two inlier views. A point that a
+        window BA drew into a camera's centre (depth ~1 mm, its image residual still small) puts ~1e18
+        into the hessian and swamps a solve over the whole map (docs/facts.md). Returns the number of
+        observations dropped."""
+        views = np.zeros(len(self.points), int)
+        touched = []
+        for k in keyframes:
+            o = self.obs[k]
+            sel = np.flatnonzero(o.inlier & (o.point >= 0))
+            near = self._reprojection(np.full(len(sel), k), self.points[o.point[sel]], o.uv[sel])[1] <= min_depth
+            o.inlier[sel[near]] = False
+            touched.append(o.point[sel[near]])
+            np.add.at(views, o.point[sel[~near]], 1)
+        dropped = np.concatenate(touched + [np.zeros(0, int)])
+        points = np.unique(dropped)
+        self.alive[points[views[points] < 2]] = False
+        return len(dropped)
 
-        ``min_depth`` > 0 leaves out the observations of points nearer than that to the camera, and
-        the points then seen fewer than twice: a point that an earlier BA drew into a camera's centre
-        (depth ~1 mm, image residual still small) puts ~1e18 into the hessian and swamps a solve
-        over the whole map (docs/facts.md)."""
+    def window(self, free: np.ndarray, observers: np.ndarray | None = None) -> MapWindow:
+        """The BA over keyframes ``free`` with the points they observe (inliers), these points'
+        observations in ``observers`` too (fixed poses) and in every other keyframe of ``free``."""
         free = np.asarray(free)
         observers = free if observers is None else np.asarray(observers)
         pts = np.unique(np.concatenate([self.obs[k].point[(self.obs[k].point >= 0) & self.obs[k].inlier]
@@ -231,16 +246,10 @@ class IncrementalSfM:
             o = self.obs[k]
             sel = np.flatnonzero(o.inlier & (o.point >= 0))
             sel = sel[in_window[o.point[sel]]]
-            if min_depth > 0 and len(sel):
-                sel = sel[self._reprojection(np.full(len(sel), k), self.points[o.point[sel]], o.uv[sel])[1] > min_depth]
             cam_idx.append(np.full(len(sel), k))
             pt_idx.append(o.point[sel])
             uv.append(o.uv[sel])
         cam_idx, pt_idx, uv = np.concatenate(cam_idx), np.concatenate(pt_idx), np.concatenate(uv)
-        if min_depth > 0:  # the points still seen twice, and their observations
-            seen = np.bincount(pt_idx, minlength=len(self.points)) >= 2
-            pts, keep = pts[seen[pts]], seen[pt_idx]
-            cam_idx, pt_idx, uv = cam_idx[keep], pt_idx[keep], uv[keep]
         if not len(cam_idx):  # e.g. a pose predicted while turning in place, with nothing triangulated
             raise SfMFailure(f"keyframes {free[0]}-{free[-1]}: no reconstructed point in view, no BA possible")
         fixed = np.setdiff1d(np.unique(cam_idx), free)
