@@ -188,3 +188,25 @@ def test_an_interrupt_drops_the_queued_tasks_of_the_pool(tmp_path):
         execute(tasks, jobs=2, dask_scheduler=None, on_done=on_done)
     started = len(list(tmp_path.glob("*.done")))
     assert 1 <= started <= 8, started  # those running and the pool's look-ahead (jobs + 1), never all 12
+
+
+def test_horizon_diagnostic_on_exact_shapes():
+    """A path that is the truth up to a similarity keeps its shape (0 m at every horizon); aligned to
+    a GPS that is the truth plus a constant offset, it inherits the offset (ratio 1); aligned to a
+    GPS with white noise, it averages the noise over the window (ratio well below 1)."""
+    from benchmarks.horizon import aligned_to_gps, shape_rms
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 120.0, 0.5)
+    truth = np.column_stack([10.0 * t, 40.0 * np.sin(t / 15.0), np.zeros_like(t)])
+    c, s = np.cos(0.3), np.sin(0.3)
+    xy = 0.5 * truth @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + np.array([7.0, -3.0, 0.0])
+    for horizon in (10.0, 60.0):
+        assert shape_rms(t, xy, truth, horizon) < 1e-9
+    offset = truth + np.array([3.0, -4.0, 0.0])
+    aligned = aligned_to_gps(t, xy, offset, 30.0)
+    np.testing.assert_allclose(np.linalg.norm(aligned - truth, axis=1), 5.0, atol=1e-6)
+    noisy = truth + np.column_stack([rng.normal(0.0, 3.0, (len(t), 2)), np.zeros(len(t))])
+    aligned = aligned_to_gps(t, xy, noisy, 60.0)
+    ratio = np.linalg.norm(aligned - truth, axis=1).mean() / np.linalg.norm(noisy - truth, axis=1).mean()
+    assert ratio < 0.4

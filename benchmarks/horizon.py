@@ -1,0 +1,121 @@
+"""How far can a camera take this GPS? The SfM's shape against the GPS error's correlation time.
+
+    python -m benchmarks.horizon --study DIR [--method sfm] [--horizons 10,30,60,120,240]
+
+Over every world of a study directory (``gpsfusion study --out DIR``) that has the run
+``<method>_k40`` (default: the SfM alone, no GPS), for each horizon L (seconds):
+
+- shape: the RMS residual of the run's keyframe positions after the horizontal similarity that best
+  fits them to the ground truth over each window of L (windows every L / 2): how well the images keep
+  the true shape over L;
+- aligned: each keyframe's position mapped by the horizontal similarity that best fits the run to the
+  GPS over the window of L centred on it, as a ratio of its mean error against ground truth to the
+  GPS's own. A crude fusion that trusts the image shape over L and the GPS's average over L.
+
+If the images keep the shape only over horizons shorter than the GPS error's correlation time (30 s
+for the default model), no such fusion averages the GPS error much: the aligned ratio stays near 1.
+Writes DIR/horizon.csv; prints the means over the worlds of each drive.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from fusion.errors import FusionError
+from fusion.sequence.registration import fit_heading_scale
+from fusion.sequence.run import gps_at_keyframes
+from fusion.sequence.scenario import read_scenario
+from fusion.sequence.trajectory import read_tum
+
+from . import program
+
+
+def _windows(t: np.ndarray, horizon: float):
+    """Boolean masks of the windows of ``horizon`` seconds, every half horizon."""
+    for start in np.arange(t[0], max(t[-1] - horizon, t[0]) + 1e-9, horizon / 2.0):
+        yield (t >= start) & (t < start + horizon)
+
+
+def shape_rms(t: np.ndarray, xy: np.ndarray, truth: np.ndarray, horizon: float) -> float:
+    """RMS residual (m) of ``xy`` after the best horizontal similarity onto ``truth`` per window."""
+    squared, n = 0.0, 0
+    for m in _windows(t, horizon):
+        if m.sum() < 3:
+            continue
+        try:
+            fit = fit_heading_scale(xy[m], truth[m])
+        except FusionError:  # a window without horizontal motion (a stop)
+            continue
+        squared += float(np.sum((fit.apply(xy[m]) - truth[m])[:, :2] ** 2))
+        n += int(m.sum())
+    return float(np.sqrt(squared / n)) if n else float("nan")
+
+
+def aligned_to_gps(t: np.ndarray, xy: np.ndarray, gps: np.ndarray, horizon: float) -> np.ndarray:
+    """Each position mapped by the similarity fitting ``xy`` to ``gps`` over the window of ``horizon``
+    centred on it (NaN where that window cannot be fitted)."""
+    out = np.full_like(xy, np.nan)
+    ok = np.isfinite(gps).all(axis=1)
+    for i in range(len(t)):
+        m = ok & (np.abs(t - t[i]) <= horizon / 2.0)
+        if m.sum() < 3:
+            continue
+        try:
+            out[i] = fit_heading_scale(xy[m], gps[m]).apply(xy[i:i + 1])[0]
+        except FusionError:
+            continue
+    return out
+
+
+def world_rows(world: Path, run: Path, horizons: list[float]) -> list[dict]:
+    scenario = read_scenario(world)
+    trajectory = read_tum(run / "trajectory.tum")
+    t, xy = trajectory.t, trajectory.positions.copy()
+    xy[:, 2] = 0.0
+    truth = scenario.groundtruth.position_at(t)
+    truth[:, 2] = 0.0
+    gps_kf = gps_at_keyframes(scenario).xyz
+    gps = np.column_stack([np.interp(t, scenario.measurements.keyframe_time, gps_kf[:, i]) for i in range(3)])
+    gps[:, 2] = 0.0
+    gps_error = np.linalg.norm(gps - truth, axis=1)
+    rows = []
+    for horizon in horizons:
+        aligned = aligned_to_gps(t, xy, gps, horizon)
+        error = np.linalg.norm(aligned - truth, axis=1)
+        both = np.isfinite(error) & np.isfinite(gps_error)
+        rows.append({"horizon_s": horizon, "shape_rms_m": shape_rms(t, xy, truth, horizon),
+                     "aligned_m_gt": float(error[both].mean()), "gps_m_gt": float(gps_error[both].mean()),
+                     "aligned_ratio_to_gps": float(error[both].mean() / gps_error[both].mean())})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--study", type=Path, required=True, help="a study directory (gpsfusion study --out)")
+    parser.add_argument("--method", default="sfm", help="the run to test: <method>_k40 (default sfm)")
+    parser.add_argument("--horizons", default="10,30,60,120,240", help="L in seconds, comma-separated")
+    args = parser.parse_args(argv)
+    program.start()
+    horizons = [float(h) for h in args.horizons.split(",")]
+    runs = sorted((args.study / "runs").glob(f"*/{args.method}_k40/trajectory.tum"))
+    if not runs:
+        raise SystemExit(f"error: no {args.method}_k40 run under {args.study / 'runs'}")
+    rows = []
+    for path in runs:
+        name = path.parent.parent.name  # <drive>-s<seed>
+        drive, seed = name.rsplit("-s", 1)
+        for row in world_rows(args.study / "worlds" / name, path.parent, horizons):
+            rows.append({"drive": drive, "seed": int(seed), "method": args.method, **row})
+    table = pd.DataFrame(rows)
+    table.to_csv(args.study / "horizon.csv", index=False, float_format="%.6g")
+    means = table.groupby(["drive", "horizon_s"])[["shape_rms_m", "aligned_ratio_to_gps"]].agg(["mean", "min", "max"])
+    print(means.round(3).to_string())
+    print(f"{len(runs)} worlds; wrote {args.study / 'horizon.csv'}")
+
+
+if __name__ == "__main__":
+    main()
