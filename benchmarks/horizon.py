@@ -14,6 +14,12 @@ Over every world of a study directory (``gpsfusion study --out DIR``) that has t
 
 If the images keep the shape only over horizons shorter than the GPS error's correlation time (30 s
 for the default model), no such fusion averages the GPS error much: the aligned ratio stays near 1.
+
+The bound: modelling the SfM's position error per axis as a drift of spectral density A / f^4 (a
+heading random walk; its residual over a window of L after a linear fit has variance ~ (2/3) A L^3,
+which gives A from the shape RMS) and the GPS's as the default ``GPSModel`` (Gauss-Markov + white),
+the best linear fusion of the two (the Wiener smoother) has error variance
+integral S_gps S_sfm / (S_gps + S_sfm) df; its ratio to the GPS's error is printed per drive.
 Writes DIR/horizon.csv; prints the means over the worlds of each drive.
 """
 
@@ -25,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from scipy.integrate import quad
+
 from fusion.errors import FusionError
 from fusion.sequence.registration import fit_heading_scale
 from fusion.sequence.run import gps_at_keyframes
@@ -32,6 +40,7 @@ from fusion.sequence.scenario import read_scenario
 from fusion.sequence.trajectory import read_tum
 
 from . import program
+from .gps_model import GPSModel
 
 
 def _windows(t: np.ndarray, horizon: float):
@@ -69,6 +78,30 @@ def aligned_to_gps(t: np.ndarray, xy: np.ndarray, gps: np.ndarray, horizon: floa
         except FusionError:
             continue
     return out
+
+
+def drift_density(horizon_s: np.ndarray, shape_rms_m: np.ndarray) -> float:
+    """A (m^2 Hz^3) of a per-axis drift of spectral density A / f^4 whose windowed residual over L has
+    variance (2/3) A L^3, fitted (geometric mean) to 2D shape RMS values over horizons L."""
+    per_axis = shape_rms_m**2 / 2.0
+    return float(np.exp(np.mean(np.log(1.5 * per_axis / horizon_s**3))))
+
+
+def wiener_ratio(drift: float, gps: GPSModel = GPSModel()) -> float:
+    """The best linear fusion's error over the GPS's, per axis, for the GPS model's Gauss-Markov +
+    white error (fixes at ``gps.rate``) and an SfM drift of density ``drift`` / f^4."""
+    nyquist = gps.rate / 2.0
+
+    def s_gps(f):
+        return 2.0 * gps.sigma_markov**2 * gps.tau / (1.0 + (2.0 * np.pi * f * gps.tau) ** 2) + gps.sigma_white**2 / gps.rate
+
+    def s_fused(f):
+        s_sfm = drift / f**4
+        return s_gps(f) * s_sfm / (s_gps(f) + s_sfm)
+
+    breaks = [1e-4, 1e-3, 1e-2, 1e-1]
+    fused = quad(s_fused, 1e-9, nyquist, points=breaks, limit=500)[0]
+    return float(np.sqrt(fused / quad(s_gps, 0.0, nyquist, points=breaks, limit=500)[0]))
 
 
 def world_rows(world: Path, run: Path, horizons: list[float]) -> list[dict]:
@@ -114,6 +147,11 @@ def main(argv: list[str] | None = None) -> None:
     table.to_csv(args.study / "horizon.csv", index=False, float_format="%.6g")
     means = table.groupby(["drive", "horizon_s"])[["shape_rms_m", "aligned_ratio_to_gps"]].agg(["mean", "min", "max"])
     print(means.round(3).to_string())
+    for drive, rows_of_drive in table.groupby("drive"):
+        fit = rows_of_drive[rows_of_drive.horizon_s <= 120.0]
+        drift = drift_density(fit.horizon_s.to_numpy(), fit.shape_rms_m.to_numpy())
+        print(f"{drive}: SfM drift A = {drift:.2e} m^2 Hz^3 (horizons <= 120 s); the best linear fusion with "
+              f"the default GPS model: {wiener_ratio(drift):.3f} x the GPS's error per axis")
     print(f"{len(runs)} worlds; wrote {args.study / 'horizon.csv'}")
 
 

@@ -210,3 +210,14 @@ def test_horizon_diagnostic_on_exact_shapes():
     aligned = aligned_to_gps(t, xy, noisy, 60.0)
     ratio = np.linalg.norm(aligned - truth, axis=1).mean() / np.linalg.norm(noisy - truth, axis=1).mean()
     assert ratio < 0.4
+
+
+def test_wiener_bound_between_a_perfect_and_a_useless_camera():
+    from benchmarks.horizon import drift_density, wiener_ratio
+
+    assert wiener_ratio(1e-12) < 0.3  # a camera that keeps the shape: most of the GPS error averages out
+    assert wiener_ratio(1e3) > 0.99  # a camera that drifts at once: the GPS alone
+    assert wiener_ratio(1e-6) < wiener_ratio(1e-5) < wiener_ratio(1e-4)
+    # (2/3) A L^3 per axis, 2D RMS: the fit returns the A that made the data
+    horizons = np.array([10.0, 30.0, 60.0])
+    np.testing.assert_allclose(drift_density(horizons, np.sqrt(2 * (2 / 3) * 4e-5 * horizons**3)), 4e-5, rtol=1e-12)
