@@ -50,7 +50,10 @@ def _windows(t: np.ndarray, horizon: float):
 
 
 def shape_rms(t: np.ndarray, xy: np.ndarray, truth: np.ndarray, horizon: float) -> float:
-    """RMS residual (m) of ``xy`` after the best horizontal similarity onto ``truth`` per window."""
+    """RMS residual (m) of ``xy`` after the best horizontal similarity onto ``truth`` per window (NaN
+    for a horizon longer than the drive)."""
+    if horizon > t[-1] - t[0]:
+        return float("nan")
     squared, n = 0.0, 0
     for m in _windows(t, horizon):
         if m.sum() < 3:
@@ -83,7 +86,9 @@ def aligned_to_gps(t: np.ndarray, xy: np.ndarray, gps: np.ndarray, horizon: floa
 def drift_density(horizon_s: np.ndarray, shape_rms_m: np.ndarray) -> float:
     """A (m^2 Hz^3) of a per-axis drift of spectral density A / f^4 whose windowed residual over L has
     variance (2/3) A L^3, fitted (geometric mean) to 2D shape RMS values over horizons L."""
-    per_axis = shape_rms_m**2 / 2.0
+    keep = np.isfinite(shape_rms_m)
+    per_axis = shape_rms_m[keep] ** 2 / 2.0
+    horizon_s = horizon_s[keep]
     return float(np.exp(np.mean(np.log(1.5 * per_axis / horizon_s**3))))
 
 
