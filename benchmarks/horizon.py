@@ -153,7 +153,10 @@ def main(argv: list[str] | None = None) -> None:
     means = table.groupby(["drive", "horizon_s"])[["shape_rms_m", "aligned_ratio_to_gps"]].agg(["mean", "min", "max"])
     print(means.round(3).to_string())
     for drive, rows_of_drive in table.groupby("drive"):
-        fit = rows_of_drive[rows_of_drive.horizon_s <= 120.0]
+        fit = rows_of_drive[(rows_of_drive.horizon_s <= 120.0) & rows_of_drive.shape_rms_m.notna()]
+        if fit.empty:
+            print(f"{drive}: too short for any horizon; no bound")
+            continue
         drift = drift_density(fit.horizon_s.to_numpy(), fit.shape_rms_m.to_numpy())
         print(f"{drive}: SfM drift A = {drift:.2e} m^2 Hz^3 (horizons <= 120 s); the best linear fusion with "
               f"the default GPS model: {wiener_ratio(drift):.3f} x the GPS's error per axis")
