@@ -385,7 +385,7 @@ def summary_table(rows: pd.DataFrame, resamples: int) -> pd.DataFrame:
             "drive": drive, "method": method, "k": k, "n": len(group),
             "median_m_gt": np.nanmedian(m), "iqr_m_gt": q3 - q1, "mean_m_gt": np.nanmean(m),
             "ci_low_m_gt": ci_m[0], "ci_high_m_gt": ci_m[1],
-            "median_ratio": np.nanmedian(ratio), "ci_low_ratio": ci_r[0], "ci_high_ratio": ci_r[1],
+            "median_ratio": pd.Series(ratio).median(), "ci_low_ratio": ci_r[0], "ci_high_ratio": ci_r[1],
             "failure_rate": float(group["diverged"].mean()),
             "mean_m_gps": group["m_gps"].mean(), "mean_image_ratio": group["image_ratio"].mean(),
             "mean_image_ratio_window": group["image_ratio_window"].mean(),
@@ -394,6 +394,10 @@ def summary_table(rows: pd.DataFrame, resamples: int) -> pd.DataFrame:
             "median_time_per_keyframe_s": group["time_per_keyframe_median_s"].median(),
         })
     return pd.DataFrame(out)
+
+
+PAIRED_COLUMNS = ["drive", "method_a", "method_b", "k", "n", "median_diff_m_gt", "mean_diff_m_gt", "ci_low", "ci_high",
+                  "p_wilcoxon", "verdict"]
 
 
 def paired_table(rows: pd.DataFrame, resamples: int) -> pd.DataFrame:
@@ -410,7 +414,7 @@ def paired_table(rows: pd.DataFrame, resamples: int) -> pd.DataFrame:
                 diff = (table[a] - table[b]).dropna().to_numpy()
                 out.append({"drive": drive, "method_a": a, "method_b": b, "k": k, **paired_statistics(
                     diff, _seed("p", drive, k, a, b), resamples)})
-    return pd.DataFrame(out)
+    return pd.DataFrame(out, columns=PAIRED_COLUMNS)  # the columns even for a study of one method
 
 
 def paired_statistics(diff: np.ndarray, seed: int, resamples: int = 9999) -> dict:

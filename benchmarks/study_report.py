@@ -47,7 +47,8 @@ def box_plots(path: Path, rows: pd.DataFrame, drives: list[str]) -> None:
         for (method, k), g in group.groupby(["method", "k"], sort=False):
             labels.append(f"{method}\nk{k}")
             data.append(g["m_gt"].to_numpy())
-        ax.boxplot(data, tick_labels=labels)
+        if data:  # a study of the SfM alone has nothing to show on this scale
+            ax.boxplot(data, tick_labels=labels)
         ax.set_ylabel("mean error vs ground truth (m)")
         ax.set_title(f"{drive} (sfm left out: its drift is off the scale)")
         ax.grid(alpha=0.3)

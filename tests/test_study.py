@@ -86,6 +86,26 @@ def test_the_study_writes_its_tables(tiny_study):
 
 
 @pytest.mark.slow
+def test_a_study_of_one_method_writes_its_tables(tiny_study, tmp_path):
+    """The SfM alone (what benchmarks.horizon needs): no pair to compare, no box to draw, no traceback."""
+    import shutil
+    from dataclasses import replace
+
+    import pandas as pd
+
+    config, out, _, _ = tiny_study
+    one = tmp_path / "sfm_only"
+    shutil.copytree(out / "worlds", one / "worlds")
+    for run in (out / "runs").glob("*/sfm_k20"):
+        shutil.copytree(run, one / "runs" / run.parent.name / run.name)
+    lines = []
+    written = study(one, replace(config, methods=("sfm",), k=(20,)), jobs=1, dask_scheduler=None, report=lines.append)
+    assert {"summary.csv", "paired.csv", "report.md"} <= set(written)
+    assert not any("sfm_k20" in line and "done" in line for line in lines)  # resumed: nothing re-run
+    assert len(pd.read_csv(one / "study.csv")) == 2
+
+
+@pytest.mark.slow
 def test_every_method_of_a_world_reads_the_same_measurements(tiny_study):
     import pandas as pd
 
