@@ -17,7 +17,7 @@ for the default model), no such fusion averages the GPS error much: the aligned 
 
 The bound: modelling the SfM's position error per axis as a drift of spectral density A / f^4 (a
 heading random walk; its residual over a window of L after a linear fit has variance ~ (2/3) A L^3,
-which gives A from the shape RMS) and the GPS's as the default ``GPSModel`` (Gauss-Markov + white),
+which gives A from the shape RMS) and the GPS's as the worlds' ``GPSModel`` (Gauss-Markov + white),
 the best linear fusion of the two (the Wiener smoother) has error variance
 integral S_gps S_sfm / (S_gps + S_sfm) df; its ratio to the GPS's error is printed per drive.
 Writes DIR/horizon.csv; prints the means over the worlds of each drive.
@@ -26,11 +26,11 @@ Writes DIR/horizon.csv; prints the means over the worlds of each drive.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
 from scipy.integrate import quad
 
 from fusion.errors import FusionError
@@ -40,6 +40,7 @@ from fusion.sequence.scenario import read_scenario
 from fusion.sequence.trajectory import read_tum
 
 from . import program
+from .config import dataclass_from_dict
 from .gps_model import GPSModel
 
 
@@ -109,6 +110,12 @@ def wiener_ratio(drift: float, gps: GPSModel = GPSModel()) -> float:
     return float(np.sqrt(fused / quad(s_gps, 0.0, nyquist, points=breaks, limit=500)[0]))
 
 
+def world_gps_model(world: Path) -> GPSModel:
+    """The GPS model a simulated world was made with (its scenario.json)."""
+    config = json.loads((world / "scenario.json").read_text())["config"]
+    return dataclass_from_dict(GPSModel, config["gps"], f"{world}/scenario.json [gps]")
+
+
 def world_rows(world: Path, run: Path, horizons: list[float]) -> list[dict]:
     scenario = read_scenario(world)
     trajectory = read_tum(run / "trajectory.tum")
@@ -158,8 +165,9 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{drive}: too short for any horizon; no bound")
             continue
         drift = drift_density(fit.horizon_s.to_numpy(), fit.shape_rms_m.to_numpy())
+        gps = world_gps_model(args.study / "worlds" / f"{drive}-s{rows_of_drive.seed.iloc[0]}")
         print(f"{drive}: SfM drift A = {drift:.2e} m^2 Hz^3 (horizons <= 120 s); the best linear fusion with "
-              f"the default GPS model: {wiener_ratio(drift):.3f} x the GPS's error per axis")
+              f"its GPS model: {wiener_ratio(drift, gps):.3f} x the GPS's error per axis")
     print(f"{len(runs)} worlds; wrote {args.study / 'horizon.csv'}")
 
 
