@@ -183,11 +183,14 @@ def specs(config: StudyConfig) -> list[tuple[str, RunSpec]]:
 
 
 def sweep_specs(config: StudyConfig) -> list[tuple[World, RunSpec]]:
-    """The baselines with their GPS sigma scaled, over the first ``sweep_seeds`` worlds of the sweep drives."""
+    """The baselines with their GPS sigma scaled, over the first ``sweep_seeds`` worlds of the sweep drives
+    that the study runs (``--drives paper`` runs no sweep)."""
     out = []
     for drive in config.sweep_drives:
         if drive not in config.drive:
             raise InputError(f"study: unknown sweep drive {drive!r}")
+        if drive not in config.drives:
+            continue
         for seed in range(1, config.sweep_seeds + 1):
             out += [(World(drive, seed), run_spec(m, config.k[0], gps_sigma_scale=s))
                     for m in config.methods if m in BASELINES for s in config.sigma_sweep]

@@ -241,3 +241,12 @@ def test_wiener_bound_between_a_perfect_and_a_useless_camera():
     # (2/3) A L^3 per axis, 2D RMS: the fit returns the A that made the data
     horizons = np.array([10.0, 30.0, 60.0])
     np.testing.assert_allclose(drift_density(horizons, np.sqrt(2 * (2 / 3) * 4e-5 * horizons**3)), 4e-5, rtol=1e-12)
+
+
+def test_the_sigma_sweep_runs_only_on_the_chosen_drives():
+    from benchmarks.study import sweep_specs
+
+    full = load_study_config(None, False, None, None, None, None)
+    assert {w.drive for w, _ in sweep_specs(full)} == set(full.sweep_drives)
+    paper = load_study_config(None, False, None, ["paper"], None, None)
+    assert sweep_specs(paper) == []
