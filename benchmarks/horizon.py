@@ -26,7 +26,6 @@ Writes DIR/horizon.csv; prints the means over the worlds of each drive.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -36,12 +35,12 @@ from scipy.integrate import quad
 from fusion.errors import FusionError
 from fusion.sequence.registration import fit_heading_scale
 from fusion.sequence.run import gps_at_keyframes
-from fusion.sequence.scenario import read_scenario
+from fusion.sequence.scenario import Scenario, read_scenario
 from fusion.sequence.trajectory import read_tum
 
 from . import program
-from .config import dataclass_from_dict
 from .gps_model import GPSModel
+from .simulate import SimulationConfig
 
 
 def _windows(t: np.ndarray, horizon: float):
@@ -110,14 +109,7 @@ def wiener_ratio(drift: float, gps: GPSModel = GPSModel()) -> float:
     return float(np.sqrt(fused / quad(s_gps, 0.0, nyquist, points=breaks, limit=500)[0]))
 
 
-def world_gps_model(world: Path) -> GPSModel:
-    """The GPS model a simulated world was made with (its scenario.json)."""
-    config = json.loads((world / "scenario.json").read_text())["config"]
-    return dataclass_from_dict(GPSModel, config["gps"], f"{world}/scenario.json [gps]")
-
-
-def world_rows(world: Path, run: Path, horizons: list[float]) -> list[dict]:
-    scenario = read_scenario(world)
+def world_rows(scenario: Scenario, run: Path, horizons: list[float]) -> list[dict]:
     trajectory = read_tum(run / "trajectory.tum")
     t, xy = trajectory.t, trajectory.positions.copy()
     xy[:, 2] = 0.0
@@ -150,10 +142,13 @@ def main(argv: list[str] | None = None) -> None:
     if not runs:
         raise SystemExit(f"error: no {args.method}_k40 run under {args.study / 'runs'}")
     rows = []
+    gps_models: dict[str, GPSModel] = {}  # the GPS model each drive's worlds were simulated with
     for path in runs:
         name = path.parent.parent.name  # <drive>-s<seed>
         drive, seed = name.rsplit("-s", 1)
-        for row in world_rows(args.study / "worlds" / name, path.parent, horizons):
+        scenario = read_scenario(args.study / "worlds" / name)
+        gps_models.setdefault(drive, SimulationConfig.from_dict(scenario.config).gps)
+        for row in world_rows(scenario, path.parent, horizons):
             rows.append({"drive": drive, "seed": int(seed), "method": args.method, **row})
     table = pd.DataFrame(rows)
     table.to_csv(args.study / "horizon.csv", index=False, float_format="%.6g")
@@ -165,9 +160,8 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{drive}: too short for any horizon; no bound")
             continue
         drift = drift_density(fit.horizon_s.to_numpy(), fit.shape_rms_m.to_numpy())
-        gps = world_gps_model(args.study / "worlds" / f"{drive}-s{rows_of_drive.seed.iloc[0]}")
         print(f"{drive}: SfM drift A = {drift:.2e} m^2 Hz^3 (horizons <= 120 s); the best linear fusion with "
-              f"its GPS model: {wiener_ratio(drift, gps):.3f} x the GPS's error per axis")
+              f"its GPS model: {wiener_ratio(drift, gps_models[drive]):.3f} x the GPS's error per axis")
     print(f"{len(runs)} worlds; wrote {args.study / 'horizon.csv'}")
 
 
