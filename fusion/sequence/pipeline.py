@@ -32,7 +32,15 @@ from .sfm import IncrementalSfM, SfMConfig, SfMFailure, SfMMap
 log = logging.getLogger(__name__)
 
 WARM_LAMBDA = (1e-6, 1e2)  # the clamp of a warm-started lambda ("warm" damping)
-GLOBAL_ITERATIONS = 10  # iterations of the "global" pass (It_max of the window BAs is 4)
+# The "global" pass's iterations. A whole map's long-wavelength deformations cost e almost nothing,
+# and Marquardt's diagonal damping takes them in small steps: UBA and IBA run their LM loop to the
+# listings' convergence test (a step gaining < 0.01 %), with lambda x2 / 2 instead of x10 / 10, with
+# which every other iteration was a rejected step (a quick world: 153 iterations to converge with
+# x10, 67 with x2, the same optimum; 10 iterations had stopped at a tenth of the cost's decrease).
+# EBA's E-iterations each cost up to ``tries`` solves of the whole map's system: it keeps 10.
+GLOBAL_PASS = {"uba": {"max_iterations": 200, "lambda_factor": 2.0},
+               "iba": {"max_iterations": 200, "lambda_factor": 2.0},
+               "eba": {"max_iterations": 10}}
 GLOBAL_MIN_DEPTH = 1.0  # m: before the global pass, observations nearer than this become outliers
 
 
@@ -246,7 +254,7 @@ class FusionPipeline:
         gps = {int(X(int(i))): self.gps[i] for i in window.free if self.gps[i] is not None and i not in self._gated}
         if not gps:
             return
-        strategy = replace(self.strategy, max_iterations=GLOBAL_ITERATIONS)
+        strategy = replace(self.strategy, **GLOBAL_PASS.get(self.strategy.name, {}))  # another strategy: its own
         try:
             result = strategy.refine(FusionProblem.from_model(window.model, window.state, gps))
         except FusionError as exc:
@@ -258,6 +266,7 @@ class FusionPipeline:
         n_obs = len(window.factors)
         self.final_pass = {
             "strategy": strategy.name, "accepted": result.accepted, "iterations": result.iterations,
+            "max_iterations": strategy.max_iterations,
             "keyframes": int(len(free)), "gps_keys": len(gps), "observations": n_obs, "near_observations_dropped": near,
             "rms_px_start": float(np.sqrt(result.e_star / n_obs)), "rms_px_final": float(np.sqrt(result.e_final / n_obs)),
             "e_ratio": result.e_final / result.e_star, "e_t_ratio": result.e_t / result.e_star,
