@@ -231,7 +231,8 @@ def test_registration_waits_for_the_chosen_gps_distance(drive, runs, tmp_path):
 @pytest.mark.parametrize("method", ["uba", "iba", "eba"])
 def test_the_global_pass_keeps_e_below_e_t(drive, method):
     """--final global: one constrained BA over the whole map after the last keyframe; it never
-    accepts e >= e_t, and it moves the map towards the GPS it was given."""
+    accepts e >= e_t, and it moves the map towards the GPS it was given; UBA's and IBA's run to
+    their convergence test, not to their iteration cap."""
     from fusion import make_strategy
     from fusion.sequence import FusionPipeline, PipelineConfig, run_sequence
 
@@ -244,6 +245,8 @@ def test_the_global_pass_keeps_e_below_e_t(drive, method):
     assert final["gps_distance_rms_final_m"] < 0.95 * final["gps_distance_rms_start_m"]
     if method == "eba":  # at least one E-iteration: the constraint moved the map
         assert final["alpha"] < 1.0
+    else:
+        assert final["iterations"] < final["max_iterations"] == 200
 
 
 @pytest.mark.slow
