@@ -21,6 +21,11 @@ which gives A from the shape RMS) and the GPS's as the worlds' ``GPSModel`` (Gau
 the best linear fusion of the two (the Wiener smoother) has error variance
 integral S_gps S_sfm / (S_gps + S_sfm) df; its ratio to the GPS's error is printed per drive.
 Writes DIR/horizon.csv; prints the means over the worlds of each drive.
+
+The image side (simulated worlds): the RMS reprojection error of the true poses and points over the
+observations the run's final map kept, against the map's own (DIR/truth_image.csv). The SfM's points
+absorb part of the pixel noise (~3 unknowns per point against ~9 residuals), so the truth lies well
+above e(x*): a bound e < e_t that excludes it keeps a fusion near the SfM's own shape.
 """
 
 from __future__ import annotations
@@ -34,8 +39,9 @@ from scipy.integrate import quad
 
 from fusion.errors import FusionError
 from fusion.sequence.registration import fit_heading_scale
-from fusion.sequence.run import gps_at_keyframes
+from fusion.sequence.run import gps_at_keyframes, squared_reprojection_errors
 from fusion.sequence.scenario import Scenario, read_scenario
+from fusion.sequence.sfm import SfMMap
 from fusion.sequence.trajectory import read_tum
 
 from . import program
@@ -130,6 +136,25 @@ def world_rows(scenario: Scenario, run: Path, horizons: list[float]) -> list[dic
     return rows
 
 
+def truth_image(scenario: Scenario, run: Path) -> dict | None:
+    """RMS reprojection error (px) of the truth and of the run's final map over the map's kept
+    observations (those of moving objects, with no fixed true point, left out); None without both."""
+    if scenario.truth is None or not (run / "map.npz").exists():
+        return None
+    with np.load(run / "map.npz") as data:
+        the_map = SfMMap(*(data[k] for k in ("R", "t", "track", "point", "obs_keyframe", "obs_track")))
+    truth = scenario.truth
+    true_map = SfMMap(truth.keyframe_trajectory(scenario.measurements.keyframe_time).camera_rotations,
+                      truth.keyframe_position, the_map.track, truth.track_point[the_map.track],
+                      the_map.obs_keyframe, the_map.obs_track)
+    e_map, e_true = (squared_reprojection_errors(scenario, m, the_map.obs_keyframe, the_map.obs_track)
+                     for m in (the_map, true_map))
+    static = np.isfinite(e_true)
+    rms_map, rms_true = np.sqrt(e_map[static].mean()), np.sqrt(e_true[static].mean())
+    return {"observations": int(static.sum()), "map_rms_px": rms_map, "truth_rms_px": rms_true,
+            "truth_image_ratio": rms_true / rms_map}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--study", type=Path, required=True, help="a study directory (gpsfusion study --out)")
@@ -141,7 +166,7 @@ def main(argv: list[str] | None = None) -> None:
     runs = sorted((args.study / "runs").glob(f"*/{args.method}_k40/trajectory.tum"))
     if not runs:
         raise SystemExit(f"error: no {args.method}_k40 run under {args.study / 'runs'}")
-    rows = []
+    rows, images = [], []
     gps_models: dict[str, GPSModel] = {}  # the GPS model each drive's worlds were simulated with
     for path in runs:
         name = path.parent.parent.name  # <drive>-s<seed>
@@ -150,6 +175,9 @@ def main(argv: list[str] | None = None) -> None:
         gps_models.setdefault(drive, SimulationConfig.from_dict(scenario.config).gps)
         for row in world_rows(scenario, path.parent, horizons):
             rows.append({"drive": drive, "seed": int(seed), "method": args.method, **row})
+        image = truth_image(scenario, path.parent)
+        if image is not None:
+            images.append({"drive": drive, "seed": int(seed), "method": args.method, **image})
     table = pd.DataFrame(rows)
     table.to_csv(args.study / "horizon.csv", index=False, float_format="%.6g")
     means = table.groupby(["drive", "horizon_s"])[["shape_rms_m", "aligned_ratio_to_gps"]].agg(["mean", "min", "max"])
@@ -162,7 +190,17 @@ def main(argv: list[str] | None = None) -> None:
         drift = drift_density(fit.horizon_s.to_numpy(), fit.shape_rms_m.to_numpy())
         print(f"{drive}: SfM drift A = {drift:.2e} m^2 Hz^3 (horizons <= 120 s); the best linear fusion with "
               f"its GPS model: {wiener_ratio(drift, gps_models[drive]):.3f} x the GPS's error per axis")
-    print(f"{len(runs)} worlds; wrote {args.study / 'horizon.csv'}")
+    written = [args.study / "horizon.csv"]
+    if images:
+        image_table = pd.DataFrame(images)
+        image_table.to_csv(args.study / "truth_image.csv", index=False, float_format="%.6g")
+        written.append(args.study / "truth_image.csv")
+        for drive, of_drive in image_table.groupby("drive"):
+            print(f"{drive}: the truth reprojects at {of_drive.truth_rms_px.mean():.2f} px RMS over the kept "
+                  f"observations, the {args.method} map at {of_drive.map_rms_px.mean():.2f} px: image ratio of the "
+                  f"truth {of_drive.truth_image_ratio.mean():.3f} ({of_drive.truth_image_ratio.min():.3f}-"
+                  f"{of_drive.truth_image_ratio.max():.3f})")
+    print(f"{len(runs)} worlds; wrote {', '.join(str(p) for p in written)}")
 
 
 if __name__ == "__main__":

@@ -243,6 +243,29 @@ def test_wiener_bound_between_a_perfect_and_a_useless_camera():
     np.testing.assert_allclose(drift_density(horizons, np.sqrt(2 * (2 / 3) * 4e-5 * horizons**3)), 4e-5, rtol=1e-12)
 
 
+@pytest.mark.slow
+def test_the_truth_reprojects_worse_than_the_sfm_map(tiny_study, tmp_path):
+    """The SfM's points absorb part of the pixel noise, so the true poses and points reproject worse
+    than the SfM's own map over its kept observations; a map that is the truth has ratio 1."""
+    from benchmarks.horizon import truth_image
+    from fusion.sequence.scenario import read_scenario, save_npz
+
+    _, out, _, _ = tiny_study
+    world = sorted((out / "worlds").iterdir())[0]
+    scenario = read_scenario(world)
+    run = out / "runs" / world.name / "sfm_k20"
+    image = truth_image(scenario, run)
+    assert image["observations"] > 1000 and 1.1 < image["truth_image_ratio"] < 2.0
+    with np.load(run / "map.npz") as data:
+        arrays = dict(data)
+    truth = scenario.truth
+    arrays.update(R=truth.keyframe_trajectory(scenario.measurements.keyframe_time).camera_rotations,
+                  t=truth.keyframe_position, point=truth.track_point[arrays["track"]])
+    (tmp_path / "true_map").mkdir()
+    save_npz(tmp_path / "true_map" / "map.npz", **arrays)
+    assert truth_image(scenario, tmp_path / "true_map")["truth_image_ratio"] == pytest.approx(1.0, abs=1e-12)
+
+
 def test_the_sigma_sweep_runs_only_on_the_chosen_drives():
     from benchmarks.study import sweep_specs
 
