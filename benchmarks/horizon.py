@@ -46,6 +46,7 @@ from fusion.sequence.trajectory import read_tum
 
 from . import program
 from .gps_model import GPSModel
+from .runner import read_map
 from .simulate import SimulationConfig
 
 
@@ -139,10 +140,9 @@ def world_rows(scenario: Scenario, run: Path, horizons: list[float]) -> list[dic
 def truth_image(scenario: Scenario, run: Path) -> dict | None:
     """RMS reprojection error (px) of the truth and of the run's final map over the map's kept
     observations (those of moving objects, with no fixed true point, left out); None without both."""
-    if scenario.truth is None or not (run / "map.npz").exists():
+    the_map = read_map(run)
+    if scenario.truth is None or the_map is None:
         return None
-    with np.load(run / "map.npz") as data:
-        the_map = SfMMap(*(data[k] for k in ("R", "t", "track", "point", "obs_keyframe", "obs_track")))
     truth = scenario.truth
     true_map = SfMMap(truth.keyframe_trajectory(scenario.measurements.keyframe_time).camera_rotations,
                       truth.keyframe_position, the_map.track, truth.track_point[the_map.track],

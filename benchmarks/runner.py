@@ -33,6 +33,7 @@ from fusion import STRATEGIES, InputError, make_strategy
 from fusion.sequence import Estimator, FusionPipeline, GPSOnly, PipelineConfig, Scenario, SequenceResult, run_sequence
 from fusion.sequence.run import STAGES, reprojection_rms
 from fusion.sequence.scenario import save_npz
+from fusion.sequence.sfm import SfMMap
 from fusion.sequence.trajectory import Trajectory, write_tum
 
 from . import program
@@ -167,6 +168,14 @@ def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Pa
     atomic_write(out / "keyframes.csv", lambda p: rows.to_csv(p, index=False, float_format="%.6f"))
     atomic_write(out / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"))
     return summary
+
+
+def read_map(run_dir: Path | None) -> SfMMap | None:
+    """The final map a run wrote (OUT/map.npz), None for a run without one (or no run)."""
+    if run_dir is None or not (run_dir / "map.npz").exists():
+        return None
+    with np.load(run_dir / "map.npz") as data:
+        return SfMMap(**{name: data[name] for name in data.files})
 
 
 def measurements_hash(scenario: Scenario) -> str:

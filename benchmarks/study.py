@@ -42,7 +42,7 @@ from fusion.sequence.sfm import SfMMap
 
 from .config import dataclass_from_dict, list_of, load_toml, read_results
 from .parallel import RunJob, Task, run_after
-from .runner import BASELINES, FUSION_METHODS, METHODS, RunSpec, atomic_write, versions
+from .runner import BASELINES, FUSION_METHODS, METHODS, RunSpec, atomic_write, read_map, versions
 
 log = logging.getLogger(__name__)
 
@@ -262,7 +262,7 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
         reference = runs.get(RunSpec("gps", config.k[0]).name)
         if reference is not None:
             gps_m_gt = summaries[reference]["location_error_gt_m"]["mean"]
-        sfm_map = _map(runs.get(RunSpec("sfm", config.k[0]).name))
+        sfm_map = read_map(runs.get(RunSpec("sfm", config.k[0]).name))
         for label, spec in specs(config):
             s = summaries[runs[spec.name]]
             g, t = s["location_error_gps_m"], s["location_error_gt_m"]
@@ -273,7 +273,7 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
                 "m_gps": g["mean"], "sigma_gps": g["std"], "max_gps": g["max"],
                 "m_gt": t["mean"], "sigma_gt": t["std"], "max_gt": t["max"],
                 "gt_ratio_to_gps": t["mean"] / gps_m_gt if gps_m_gt else np.nan,
-                "image_ratio": final_image_ratio(scenario, sfm_map, _map(runs[spec.name])),
+                "image_ratio": final_image_ratio(scenario, sfm_map, read_map(runs[spec.name])),
                 "image_ratio_window": _window_ratio(runs, spec, keyframes),
                 "failures": s["failures"], "map_resets": map_resets,
                 "diverged": bool(map_resets > 0 or (t["max"] is not None and t["max"] > DIVERGED_M)),
@@ -295,13 +295,6 @@ def sweep_rows(out: Path, sweep: list[tuple[World, RunSpec]], summaries: dict[Pa
         rows.append({"drive": w.drive, "seed": w.seed, "method": spec.method, "sigma_scale": spec.gps_sigma_scale,
                      "m_gt": s["location_error_gt_m"]["mean"], "max_gt": s["location_error_gt_m"]["max"]})
     return pd.DataFrame(rows)
-
-
-def _map(run_dir: Path | None) -> SfMMap | None:
-    if run_dir is None or not (run_dir / "map.npz").exists():
-        return None
-    with np.load(run_dir / "map.npz") as data:
-        return SfMMap(**{name: data[name] for name in data.files})
 
 
 def _window_ratio(runs: dict[str, Path], spec: RunSpec, keyframes: pd.DataFrame) -> float:
