@@ -9,6 +9,7 @@ import logging
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -114,7 +115,8 @@ def cmd_run(args) -> None:
     spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed,
                    registration_distance=args.registration_distance, refit_distance=args.refit_distance,
                    lever_arm=None if args.lever_arm is None else tuple(args.lever_arm), damping=args.damping,
-                   gps_keyframes=args.gps_keyframes, final=args.final)
+                   gps_keyframes=args.gps_keyframes, final=args.final, gps_bias=args.gps_bias,
+                   gps_bias_tau=args.gps_bias_tau)
     if args.images is not None:
         scenario, fps = _image_scenario(args)
     else:
@@ -183,6 +185,10 @@ def cmd_reproduce(args) -> None:
     from .reproduce import ReproduceConfig, reproduce
 
     config = ReproduceConfig.from_dict(load_toml(args.config) if args.config else {})
+    options = {name: getattr(args, name) for name in ("damping", "gps_keyframes", "final", "gps_bias")}
+    config = replace(config, **{name: value for name, value in options.items() if value is not None})
+    if config.gps_bias != "none" and config.final != "global":
+        raise InputError("--gps-bias markov weights the GPS term of the global pass: it needs --final global")
     jobs = args.jobs or max(1, os.cpu_count() or 1)
     t0 = time.perf_counter()
     written = reproduce(args.out, config, args.scenario, args.quick, jobs, args.dask_scheduler,
@@ -323,6 +329,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--damping", choices=["paper", "warm"], default="paper",
                      help="warm: each fusion's lambda starts from the previous one's last accepted lambda "
                           "(beyond the paper)")
+    run.add_argument("--gps-bias", choices=["none", "markov"], default="none",
+                     help="markov: the global pass's GPS term (UBA, IBA) takes the GPS error for a Gauss-Markov "
+                          "bias, eliminated: c^T Q c instead of ||c||^2 (beyond the paper)")
+    run.add_argument("--gps-bias-tau", type=float, default=PipelineConfig.gps_bias_tau, metavar="SECONDS",
+                     help="the bias's correlation time (default %(default)g s: the simulated receiver's)")
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
 
@@ -332,6 +343,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--quick", action="store_true", help="the short scenario (a few minutes)")
     rep.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
     rep.add_argument("--dask-scheduler", metavar="ADDRESS", help="send the runs to a Dask distributed cluster")
+    for flag, choices in (("--damping", ["paper", "warm"]), ("--gps-keyframes", ["newest", "window"]),
+                          ("--final", ["none", "global"]), ("--gps-bias", ["none", "markov"])):
+        rep.add_argument(flag, choices=choices, help="the fusion runs' option of `gpsfusion run` (beyond the "
+                         "paper; default: the config's, else the paper's)")
     rep.add_argument("--out", type=Path, required=True)
     rep.add_argument("--update-reference", type=Path, nargs="?", const=Path("benchmarks/reference"),
                      metavar="DIR", help="copy the resulting CSVs into the checkout's reference folder "

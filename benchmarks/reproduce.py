@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from fusion import InputError
+from fusion.sequence import PipelineConfig
 
 from .config import dataclass_from_dict, list_of, load_toml, read_results
 from .parallel import RunJob, run_jobs
@@ -64,11 +65,24 @@ class ReproduceConfig:
     k: tuple[int, ...] = (40, 30)
     sweep: tuple[float, ...] = SWEEP
     seed: int = 0
+    # the fusion runs' options beyond the paper (``gpsfusion run --damping`` etc.); the defaults are the paper's
+    damping: str = PipelineConfig.damping
+    gps_keyframes: str = PipelineConfig.gps_keyframes
+    final: str = PipelineConfig.final
+    gps_bias: str = PipelineConfig.gps_bias
 
     @classmethod
     def from_dict(cls, data: dict) -> "ReproduceConfig":
         return dataclass_from_dict(cls, data, "reproduce config",
                                    {"methods": list_of(str), "k": list_of(int), "sweep": list_of(float)})
+
+    def spec(self, method: str, k: int, **fields) -> RunSpec:
+        """The run of ``method`` at window size ``k``; a fusion BA carries the options (``gps_bias``
+        only UBA and IBA: EBA's constraint has no GPS term to weight)."""
+        options = {} if method not in FUSION_METHODS else {
+            "damping": self.damping, "gps_keyframes": self.gps_keyframes, "final": self.final,
+            "gps_bias": self.gps_bias if method in ("uba", "iba") else PipelineConfig.gps_bias}
+        return RunSpec(method, k, seed=self.seed, uncertainty=False, **options, **fields)
 
 
 def plan(config: ReproduceConfig) -> list[RunSpec]:
@@ -76,13 +90,12 @@ def plan(config: ReproduceConfig) -> list[RunSpec]:
     reference of Table 2) at every k; the weight sweep at the first k. The tables need no per-keyframe
     uncertainty (it changes no result and costs 6-8 ms per keyframe)."""
     k_main = config.k[0]
-    specs = [RunSpec(m, k_main, seed=config.seed, uncertainty=False) for m in config.methods]
+    specs = [config.spec(m, k_main) for m in config.methods]
     for k in config.k[1:]:
-        specs += [RunSpec(m, k, seed=config.seed, uncertainty=False) for m in config.methods
-                  if m in (*FUSION_METHODS, "sfm")]
+        specs += [config.spec(m, k) for m in config.methods if m in (*FUSION_METHODS, "sfm")]
     for m in ("uba", "iba"):
         if m in config.methods:
-            specs += [RunSpec(m, k_main, weight_scale=w, seed=config.seed, uncertainty=False) for w in config.sweep]
+            specs += [config.spec(m, k_main, weight_scale=w) for w in config.sweep]
     return specs
 
 
@@ -116,17 +129,17 @@ def image_ratio(out: Path, name: str, k: int) -> np.ndarray:
 def tables(specs: list[RunSpec], summaries: dict[str, dict], out: Path, config: ReproduceConfig) -> dict[str, pd.DataFrame]:
     k_main = config.k[0]
     fusion = [m for m in FUSION_METHODS if m in config.methods]
-    table1 = pd.DataFrame([location_row(m, summaries[RunSpec(m, k_main).name]) for m in config.methods])
+    table1 = pd.DataFrame([location_row(m, summaries[config.spec(m, k_main).name]) for m in config.methods])
     rows2 = []
     for m in fusion:
         row = {"method": m}
         for k in config.k:
-            r = image_ratio(out, RunSpec(m, k).name, k)
+            r = image_ratio(out, config.spec(m, k).name, k)
             row.update({f"k{k}_m": r.mean(), f"k{k}_sigma": r.std(), f"k{k}_max": r.max()})
         rows2.append(row)
     table2 = pd.DataFrame(rows2)
     k_second = config.k[1] if len(config.k) > 1 else k_main
-    table3 = pd.DataFrame([location_row(m, summaries[RunSpec(m, k_second).name]) for m in fusion])
+    table3 = pd.DataFrame([location_row(m, summaries[config.spec(m, k_second).name]) for m in fusion])
     rows4 = []
     for spec in specs:
         if spec.weight_scale != 1.0:
@@ -180,11 +193,11 @@ def figures(out: Path, scenario, config: ReproduceConfig) -> list[str]:
     for fig, k in (("fig3.png", k_main), ("fig4.png", config.k[1] if len(config.k) > 1 else None)):
         if k is None:
             continue
-        curves = {m: _keyframes(out, RunSpec(m, k).name)["error_gps_m"].to_numpy() for m in curves_methods}
+        curves = {m: _keyframes(out, config.spec(m, k).name)["error_gps_m"].to_numpy() for m in curves_methods}
         error_curves(out / fig, curves, f"location error relative to GPS, k = {k} (paper Fig. {fig[3]})")
         written.append(fig)
     gt = scenario.keyframe_groundtruth().positions
-    tracks = {m: _keyframes(out, RunSpec(m, k_main).name)[["x", "y", "z"]].to_numpy()
+    tracks = {m: _keyframes(out, config.spec(m, k_main).name)[["x", "y", "z"]].to_numpy()
               for m in config.methods if m not in ("sfm",)}
     tracks["gt"] = gt
     if "sfm" in config.methods:
@@ -343,10 +356,8 @@ def claims(runs: pd.DataFrame, k: int = 40) -> list[str]:
         return problems
     sfm = runs.at[RunSpec("sfm", k).name, "m_gt"]
     factor = 10.0 if sfm > 100.0 else 3.0
-    for m in FUSION_METHODS:
-        name = RunSpec(m, k).name
-        if name not in runs.index:
-            continue
+    main = runs[runs["method"].isin(FUSION_METHODS) & (runs["k"] == k) & (runs["weight_scale"] == 1.0)]
+    for name in main.index:
         if not runs.at[name, "m_gt"] * factor < sfm:
             problems.append(f"claim: {name} mean error vs ground truth {runs.at[name, 'm_gt']:.3g} m is not "
                             f"{factor:g}x below SfM's {sfm:.3g} m")

@@ -62,6 +62,8 @@ class RunSpec:
     damping: str = PipelineConfig.damping  # "warm": lambda from the previous fusion (beyond the paper)
     gps_keyframes: str = PipelineConfig.gps_keyframes  # "window": the window's mean GPS (beyond the paper)
     final: str = PipelineConfig.final  # "global": a constrained BA over the whole map at the end
+    gps_bias: str = PipelineConfig.gps_bias  # "markov": the global pass's GPS term with a Gauss-Markov bias
+    gps_bias_tau: float = PipelineConfig.gps_bias_tau  # s: its correlation time
 
     @property
     def name(self) -> str:
@@ -75,7 +77,10 @@ class RunSpec:
         damping = "" if self.damping == PipelineConfig.damping else f"_{self.damping}"
         gps = "" if self.gps_keyframes == PipelineConfig.gps_keyframes else f"_{self.gps_keyframes}"
         final = "" if self.final == PipelineConfig.final else f"_{self.final}"
-        return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}{damping}{gps}{final}"
+        bias = "" if self.gps_bias == PipelineConfig.gps_bias else f"_{self.gps_bias}"
+        if self.gps_bias_tau != PipelineConfig.gps_bias_tau:
+            bias += f"_tau{self.gps_bias_tau:g}"
+        return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}{damping}{gps}{final}{bias}"
 
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
@@ -84,7 +89,7 @@ def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
                             refit_distance=spec.refit_distance,
                             lever_arm=None if spec.lever_arm is None else tuple(spec.lever_arm),
                             uncertainty=spec.uncertainty, damping=spec.damping, gps_keyframes=spec.gps_keyframes,
-                            final=spec.final)
+                            final=spec.final, gps_bias=spec.gps_bias, gps_bias_tau=spec.gps_bias_tau)
     if spec.lever_arm is not None and spec.method not in ("sfm", *FUSION_METHODS):
         raise InputError(f"--lever-arm is for the fusion pipeline (sfm, {', '.join(FUSION_METHODS)}), "
                          f"not {spec.method}")

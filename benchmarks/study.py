@@ -152,8 +152,9 @@ def worlds(config: StudyConfig) -> list[World]:
     return [World(d, s) for s in range(1, config.seeds + 1) for d in config.drives]
 
 
-# the options a fusion method's label may carry: "eba+window+warm+global" (beyond the paper)
-VARIANTS = {"window": {"gps_keyframes": "window"}, "warm": {"damping": "warm"}, "global": {"final": "global"}}
+# the options a fusion method's label may carry: "eba+window+warm+global", "iba+global+markov" (beyond the paper)
+VARIANTS = {"window": {"gps_keyframes": "window"}, "warm": {"damping": "warm"}, "global": {"final": "global"},
+            "markov": {"gps_bias": "markov"}}
 
 
 def run_spec(label: str, k: int, **extra) -> RunSpec:

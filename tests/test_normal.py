@@ -121,3 +121,116 @@ def test_the_banded_sparse_path_equals_the_dense_one(small_window, monkeypatch, 
         np.testing.assert_allclose(b.reduced, a.reduced, atol=1e-9 * scale)
         np.testing.assert_allclose(b.points, a.points, atol=1e-9 * scale)
     np.testing.assert_allclose(sparse_lin.column(4).reduced, dense_lin.column(4).reduced, atol=1e-12)
+
+
+# --- a GPS error correlated in time (costs.GaussMarkovGPS, beyond the paper) --------------------------
+
+def test_the_gauss_markov_precision_is_the_inverse_of_its_covariance():
+    """Q of c^T Q c (the bias states eliminated) = Sigma^-1 with Sigma_ij = exp(-|t_i - t_j| / tau),
+    per axis, the axes independent; keys may come in any order."""
+    from fusion.solver.costs import GaussMarkovGPS
+
+    t = np.random.default_rng(3).permutation(np.cumsum(np.random.default_rng(4).uniform(0.1, 20.0, 40)))
+    Q = GaussMarkovGPS(tau=30.0).precision(t).toarray()
+    sigma = np.exp(-np.abs(t[:, None] - t[None, :]) / 30.0)
+    for axis in range(3):
+        np.testing.assert_allclose(Q[axis::3, axis::3] @ sigma, np.eye(len(t)), atol=1e-9)
+    assert np.all(Q[0::3, 1::3] == 0) and np.all(Q[0::3, 2::3] == 0)
+    with pytest.raises(ValueError, match="all different"):
+        GaussMarkovGPS(tau=30.0).precision(np.array([0.0, 1.0, 1.0]))
+
+
+@pytest.fixture(scope="module")
+def correlated(small_window):
+    """The small window with GPS on every free keyframe, off by a smooth error (~1 m) plus 0.1 m of
+    noise, and a 30 s Gauss-Markov GPS error model."""
+    from fusion import FusionProblem
+    from fusion.solver.costs import GaussMarkovGPS
+
+    base = small_window.problem
+    model, x = base.model, base.x_star
+    keys = [int(k) for k in model.position_index if int(k) not in base.fixed]
+    rng = np.random.default_rng(5)
+    smooth = np.array([0.8, -0.5, 0.3])
+    gps = {k: model.position(x, k) + smooth * (1.0 + 0.1 * i) + rng.normal(0.0, 0.1, 3) for i, k in enumerate(keys)}
+    times = {k: 0.3 * i for i, k in enumerate(keys)}
+    return FusionProblem.from_model(model, x, gps, gps_error=GaussMarkovGPS(30.0), gps_times=times)
+
+
+@pytest.mark.parametrize("path", ["dense", "banded"])
+def test_the_iba_step_with_a_correlated_gps_equals_dense_solve(correlated, monkeypatch, path):
+    """IBA's step with the GPS term c^T Q c (Q couples the GPS keys: added to the reduced system) =
+    a dense solve of (H_I + lambda diag(H_I)) Delta = -g_I, H_I = s H + g~ g~^T + 2 P^T Q P, to 1e-9;
+    on the dense path and on the banded sparse one."""
+    import fusion.solver.models as models
+    from fusion.solver.costs import SquaredGPSDistance
+
+    problem = correlated
+    monkeypatch.setattr(models, "DENSE_LIMIT", 10**9 if path == "dense" else 0)
+    lin = problem.model.linearize(problem.x_star)
+    assert lin.sparse == (path == "banded")
+    H = _dense_sparse(lin) if lin.sparse else dense(lin)
+    e, c = problem.e_star, problem.c()
+    Q = problem.gps_precision.toarray()
+    assert np.count_nonzero(Q - np.diag(np.diag(Q))) > 0
+    e_t = IBA().e_t_ratio * e
+    distance = SquaredGPSDistance(1.0, problem.gps_precision)
+    barrier = Barrier(gamma=(e_t - e) * distance.value(c) / 10.0, e_t=e_t)
+    lam = 1e-3
+    step = iba_step(problem, lin, barrier, lam, e, c, distance)
+
+    g = flat(lin.g)
+    P = np.zeros((len(c), H.shape[0]))
+    P[np.arange(len(c)), problem.x1_index] = 1.0
+    s = barrier.gamma / (e_t - e) ** 2
+    H_I = s * H + 2.0 * barrier.gamma / (e_t - e) ** 3 * np.outer(g, g) + 2.0 * P.T @ Q @ P
+    g_I = s * g + 2.0 * P.T @ Q @ c
+    expected = np.linalg.solve(H_I + lam * np.diag(np.diag(H_I)), -g_I)
+    np.testing.assert_allclose(flat(step), expected, rtol=1e-8, atol=1e-9 * np.abs(expected).max())
+
+
+def _dense_sparse(lin):
+    from dataclasses import replace
+    return dense(replace(lin, U=lin.U.toarray()))
+
+
+def test_uba_and_iba_with_a_correlated_gps_keep_e_below_e_t_and_approach_the_gps(correlated):
+    """The strategies with c^T Q c: the output has e < e_t and a smaller c^T Q c than x* (UBA at
+    beta x 0.3: at the paper's beta its output on this window has e >= e_t, with Q as without)."""
+    from fusion import UBA
+    from fusion.solver.costs import SquaredGPSDistance
+
+    problem = correlated
+    distance = SquaredGPSDistance(1.0, problem.gps_precision)
+    for strategy in (UBA(max_iterations=20, beta_scale=0.3), IBA(max_iterations=20)):
+        result = strategy.refine(problem)
+        assert result.accepted, result.reason
+        assert result.e_final < result.e_t
+        assert distance.value(problem.c_of(result.x)) < 0.9 * distance.value(problem.c())
+
+
+def test_plus_a_coupling_no_point_makes_grows_the_band(correlated, monkeypatch):
+    """``NormalEquations.plus`` with a term coupling the first and last GPS-keyed cameras (no point
+    sees both): on the banded path the pattern grows, and the solve equals the dense one to 1e-9."""
+    import scipy.sparse as sp
+
+    import fusion.solver.models as models
+
+    problem = correlated
+    monkeypatch.setattr(models, "DENSE_LIMIT", 0)
+    lin = problem.model.linearize(problem.x_star)
+    first, last = problem.x1_index[:3], problem.x1_index[-3:]
+    n = len(lin.g.reduced)
+    a = 0.3 * np.abs(lin.U.diagonal()).max()  # a (e_f - e_l)(e_f - e_l)^T per coordinate: positive semi-definite
+    rows, cols = np.r_[first, last, first, last], np.r_[first, last, last, first]
+    M = sp.coo_matrix((np.r_[np.full(6, a), np.full(6, -a)], (rows, cols)), shape=(n, n)).tocsr()
+    pairs = lin.blocks.pairs[0]
+    assert not np.any((pairs[:, 0] == first[0] // 6) & (pairs[:, 1] == last[0] // 6))
+    coupled = lin.plus(M)
+    assert coupled.blocks is not lin.blocks
+    damping = lin.diagonal() * 1e-3
+    x = coupled.solve(damping, -lin.g)
+    H = _dense_sparse(lin)
+    H[:n, :n] += M.toarray()
+    expected = np.linalg.solve(H + np.diag(flat(damping)), -flat(lin.g))
+    np.testing.assert_allclose(flat(x), expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())

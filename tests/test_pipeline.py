@@ -228,15 +228,18 @@ def test_registration_waits_for_the_chosen_gps_distance(drive, runs, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["uba", "iba", "eba"])
+@pytest.mark.parametrize("method", ["uba", "iba", "eba", "iba+markov"])
 def test_the_global_pass_keeps_e_below_e_t(drive, method):
     """--final global: one constrained BA over the whole map after the last keyframe; it never
     accepts e >= e_t, and it moves the map towards the GPS it was given; UBA's and IBA's run to
-    their convergence test, not to their iteration cap."""
+    their convergence test, not to their iteration cap (also with the GPS term of a Gauss-Markov
+    bias, ``gps_bias="markov"``)."""
     from fusion import make_strategy
     from fusion.sequence import FusionPipeline, PipelineConfig, run_sequence
 
-    pipeline = FusionPipeline(drive.calibration, make_strategy(method), PipelineConfig(k=30, final="global"))
+    method, _, bias = method.partition("+")
+    config = PipelineConfig(k=30, final="global", gps_bias=bias or "none")
+    pipeline = FusionPipeline(drive.calibration, make_strategy(method), config)
     result = run_sequence(pipeline, drive)
     final = result.extra["final_pass"]
     assert final["keyframes"] >= 0.9 * drive.measurements.n_keyframes and final["gps_keys"] > 50

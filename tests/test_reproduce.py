@@ -113,9 +113,21 @@ def test_dask_local_cluster(tiny, tmp_path):
 def test_paper_claims_are_checked():
     from benchmarks.reproduce import claims
 
-    runs = pd.DataFrame({"run": ["sfm_k40", "uba_k40", "eba_k40"], "m_gt": [300.0, 5.0, 40.0],
+    runs = pd.DataFrame({"run": ["sfm_k40", "uba_k40", "eba_k40_global"], "method": ["sfm", "uba", "eba"],
+                         "k": 40, "weight_scale": 1.0, "m_gt": [300.0, 5.0, 40.0],
                          "m_2d": [np.nan, 1.04, 1.2]}).set_index("run")
     problems = claims(runs)
-    assert len(problems) == 2 and all(p.startswith("claim: eba_k40") for p in problems)
-    runs.loc["eba_k40"] = [5.0, 1.04]
+    assert len(problems) == 2 and all(p.startswith("claim: eba_k40_global") for p in problems)
+    runs.loc["eba_k40_global", ["m_gt", "m_2d"]] = [5.0, 1.04]
     assert claims(runs) == []
+
+
+def test_plan_carries_the_options_beyond_the_paper_to_the_fusion_runs():
+    """reproduce --damping warm --final global --gps-bias markov: every fusion run (and the weight
+    sweep) with the options, the bias on UBA and IBA only; the other methods as they are."""
+    config = ReproduceConfig(damping="warm", final="global", gps_bias="markov")
+    names = {s.name for s in plan(config)}
+    assert {"sfm_k40", "gps_k40", "isam2_k40", "ekf_k40", "uba_k40_warm_global_markov", "iba_k30_warm_global_markov",
+            "eba_k40_warm_global", "iba_k40_w0.1_warm_global_markov"} <= names
+    assert not any(n.startswith("eba") and n.endswith("markov") for n in names)
+    assert main(["reproduce", "--gps-bias", "markov", "--out", "unused"]) == 2

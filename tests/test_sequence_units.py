@@ -102,3 +102,21 @@ def test_warm_damping_starts_from_the_last_accepted_lambda():
     assert paper._strategy() == EBA()
     with pytest.raises(Exception, match="damping must be"):
         FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig(damping="hot"))
+
+
+def test_gps_bias_markov_is_for_the_global_pass_of_uba_and_iba():
+    """'markov' weights the GPS term of the global pass (many GPS keys in time); anywhere else it
+    would change nothing, so it is refused with a one-line error."""
+    from fusion import EBA, IBA
+    from fusion.errors import FusionError
+
+    camera = Calibration(400.0, 400.0, 320.0, 176.0)
+    FusionPipeline(camera, IBA(), PipelineConfig(final="global", gps_bias="markov"))
+    for strategy, config in ((IBA(), PipelineConfig(gps_bias="markov")),
+                             (EBA(), PipelineConfig(final="global", gps_bias="markov"))):
+        with pytest.raises(FusionError, match="gps_bias 'markov'"):
+            FusionPipeline(camera, strategy, config)
+    with pytest.raises(FusionError, match="gps_bias must be"):
+        FusionPipeline(camera, IBA(), PipelineConfig(final="global", gps_bias="random"))
+    with pytest.raises(FusionError, match="gps_bias_tau must be > 0"):
+        FusionPipeline(camera, IBA(), PipelineConfig(final="global", gps_bias="markov", gps_bias_tau=0.0))

@@ -25,7 +25,8 @@ from factors.projection import Calibration
 from ..errors import FusionError
 from ..solver.lm import bundle_adjust
 from ..solver.problem import FusionProblem, marginal_covariance
-from ..solver.strategies import Strategy
+from ..solver.costs import GaussMarkovGPS
+from ..solver.strategies import IBA, UBA, Strategy
 from .registration import RegistrationError, Similarity, fit_heading_scale, register
 from .sfm import IncrementalSfM, SfMConfig, SfMFailure, SfMMap
 
@@ -140,6 +141,8 @@ class PipelineConfig:
     damping: str = "paper"  # "warm": lambda starts from the previous fusion's last accepted one (beyond the paper)
     gps_keyframes: str = "newest"  # "window": the mean of the window's GPS positions (beyond the paper)
     final: str = "none"  # "global": one constrained BA over the whole map after the last keyframe (beyond the paper)
+    gps_bias: str = "none"  # "markov": the global pass's GPS term models a Gauss-Markov bias (UBA, IBA; beyond the paper)
+    gps_bias_tau: float = 30.0  # s: its correlation time (that of the simulated receiver's error)
     uncertainty: bool = True  # each keyframe's position covariance in its window (keyframes.csv sigma_h_m)
     sfm: SfMConfig = SfMConfig()
 
@@ -215,6 +218,14 @@ class FusionPipeline:
             raise FusionError("gps_keyframes 'window' and a lever arm cannot be combined")
         if config.final not in ("none", "global"):
             raise FusionError(f"final must be 'none' or 'global', got {config.final!r}")
+        if config.gps_bias not in ("none", "markov"):
+            raise FusionError(f"gps_bias must be 'none' or 'markov', got {config.gps_bias!r}")
+        if config.gps_bias == "markov" and (config.final != "global" or not isinstance(strategy, (UBA, IBA))):
+            raise FusionError("gps_bias 'markov' weights the GPS term of the global pass of UBA or IBA "
+                              "(final 'global'); a window's fusion has one GPS key, EBA no GPS term")
+        if config.gps_bias == "markov" and not config.gps_bias_tau > 0:
+            raise FusionError(f"gps_bias_tau must be > 0 s, got {config.gps_bias_tau!r}")
+        self._gps_error = GaussMarkovGPS(config.gps_bias_tau) if config.gps_bias == "markov" else None
         self.final_pass: dict | None = None  # what the global pass did (summary.json)
 
     # --- Estimator ------------------------------------------------------------------------------
@@ -256,7 +267,10 @@ class FusionPipeline:
             return
         strategy = replace(self.strategy, **GLOBAL_PASS.get(self.strategy.name, {}))  # another strategy: its own
         try:
-            result = strategy.refine(FusionProblem.from_model(window.model, window.state, gps))
+            times = {int(X(int(i))): sfm.times[i] for i in window.free} if self._gps_error is not None else None
+            problem = FusionProblem.from_model(window.model, window.state, gps, gps_error=self._gps_error,
+                                               gps_times=times)
+            result = strategy.refine(problem)
         except FusionError as exc:
             log.warning("global pass failed: %s", exc)
             self.final_pass = {"accepted": False, "reason": str(exc)}

@@ -6,10 +6,11 @@ generic linearisation or the compiled projection factors) and the Schur-compleme
 (normal.py) are what they are built from.
 """
 
+from .costs import GaussMarkovGPS
 from .lm import bundle_adjust, levenberg_marquardt
 from .optimizer import FusionOptimizer, minimise
 from .problem import FusionProblem, FusionResult, IterationRecord
 from .strategies import EBA, IBA, STRATEGIES, UBA, Strategy, make_strategy, refine
 
-__all__ = ["EBA", "IBA", "STRATEGIES", "UBA", "FusionOptimizer", "FusionProblem", "FusionResult", "IterationRecord",
+__all__ = ["EBA", "IBA", "STRATEGIES", "UBA", "FusionOptimizer", "GaussMarkovGPS", "FusionProblem", "FusionResult", "IterationRecord",
            "Strategy", "bundle_adjust", "levenberg_marquardt", "make_strategy", "minimise", "refine"]

@@ -8,6 +8,9 @@ few numpy lines, kept apart from the image term so that each cost reads like its
 - EBA, Eq. 14:  c_alpha(x) = c(x) - alpha c(x*) = 0             -> ``PositionConstraint``
 
 (UBA's term as a GTSAM factor, for GTSAM's own optimizers, is ``factors.gps_factor``.)
+
+Beyond the paper: with a GPS error correlated in time (``GaussMarkovGPS``, a bias state), the GPS
+term of UBA and IBA becomes c^T Q c, Q the error's precision over the GPS keys.
 """
 
 from __future__ import annotations
@@ -15,23 +18,72 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+
+
+@dataclass(frozen=True)
+class GaussMarkovGPS:
+    """A GPS error that is a first-order Gauss-Markov process in time, correlation time ``tau`` (s):
+    a bias state b_i = phi_i b_(i-1) + w_i, phi_i = exp(-(t_i - t_(i-1)) / tau), of stationary
+    variance sigma^2. Taking each GPS key's offset c_i for its bias and eliminating the bias states
+    gives sigma^2 times the error's negative log-likelihood,
+        c^T Q c = ||c_1||^2 + sum_i ||c_i - phi_i c_(i-1)||^2 / (1 - phi_i^2)   (keys in time order):
+    a deviation from the GPS that is smooth over tau costs little, one that jumps costs much.
+    (The white part of a receiver's error is left out: it would make Q dense; the Gauss-Markov part
+    alone keeps Q tridiagonal over time, so the term couples only consecutive GPS keys.)"""
+
+    tau: float
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.tau) and self.tau > 0):
+            raise ValueError(f"the GPS bias correlation time must be > 0 s, got {self.tau!r}")
+
+    def precision(self, times: np.ndarray) -> sp.csr_matrix:
+        """Q over c stacked per key (3 per key, keys in the order of ``times``, which must differ)."""
+        times = np.asarray(times, float)
+        order = np.argsort(times, kind="stable")
+        dt = np.diff(times[order])
+        if not np.all(np.isfinite(times)) or np.any(dt <= 0):
+            raise ValueError("the GPS keys' times must be finite and all different")
+        phi = np.exp(-dt / self.tau)
+        scale = 1.0 / np.sqrt(1.0 - phi**2)
+        n = len(times)
+        # the whitening W (rows: the innovations), keys in time order; then back to the given order
+        W = sp.diags([np.r_[1.0, scale], -phi * scale], [0, -1], shape=(n, n), format="csr")
+        P = sp.csr_matrix((np.ones(n), (np.arange(n), order)), shape=(n, n))  # c_sorted = P c
+        Q = (P.T @ (W.T @ W) @ P).tocsr()
+        return sp.kron(Q, sp.identity(3), format="csr")
 
 
 @dataclass(frozen=True)
 class SquaredGPSDistance:
     """weight ||c||^2 with its gradient and Gauss-Newton hessian over x1: UBA's GPS term of Eq. 1
-    (weight beta) and IBA's objective term of Eq. 2 (weight 1)."""
+    (weight beta) and IBA's objective term of Eq. 2 (weight 1); weight c^T Q c with a ``precision`` Q
+    (``GaussMarkovGPS``), whose off-diagonal part couples the GPS keys (``hessian_off_diagonal``)."""
 
     weight: float
+    precision: sp.csr_matrix | None = None  # None: Q = I, the paper's term
 
     def value(self, c: np.ndarray) -> float:
-        return self.weight * float(c @ c)
+        if self.precision is None:
+            return self.weight * float(c @ c)
+        return self.weight * float(c @ (self.precision @ c))
 
     def gradient(self, c: np.ndarray) -> np.ndarray:
-        return 2.0 * self.weight * c  # 2 w P^T c, P = (I 0)
+        if self.precision is None:
+            return 2.0 * self.weight * c  # 2 w P^T c, P = (I 0)
+        return 2.0 * self.weight * (self.precision @ c)
 
     def hessian_diagonal(self, c: np.ndarray) -> np.ndarray:
-        return np.full_like(c, 2.0 * self.weight)  # 2 w P^T P
+        if self.precision is None:
+            return np.full_like(c, 2.0 * self.weight)  # 2 w P^T P
+        return 2.0 * self.weight * self.precision.diagonal()
+
+    def hessian_off_diagonal(self) -> sp.csr_matrix | None:
+        """2 w (Q - diag(Q)) over x1, or None if the term is diagonal."""
+        if self.precision is None:
+            return None
+        return (2.0 * self.weight * (self.precision - sp.diags(self.precision.diagonal()))).tocsr()
 
 
 @dataclass(frozen=True)

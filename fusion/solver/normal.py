@@ -17,7 +17,7 @@ H = 2 J^T J and g = 2 J^T E as in the paper (Sec. 3), for e(x) = ||E(x)||^2.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from functools import cached_property
 
@@ -146,6 +146,22 @@ class NormalEquations:
         """diag(H), the LM damping pattern of Sec. 3.1."""
         diag_u = self.U.diagonal() if self.sparse else np.diag(self.U).copy()
         return Step(np.asarray(diag_u, float), np.diagonal(self.V, axis1=1, axis2=2).copy())
+
+    def plus(self, M: sp.spmatrix) -> "NormalEquations":
+        """H + (M 0; 0 0) for a symmetric M over the reduced unknowns: a GPS term that couples cameras
+        (``costs.GaussMarkovGPS``). The reduced system's block pattern grows if M couples blocks that
+        no point does (rare in a sequence: consecutive keyframes share points)."""
+        if not self.sparse:
+            return replace(self, U=self.U + M.toarray())
+        U = (self.U + M).tocsr()
+        b = self.blocks
+        n_blocks = b.n_rows // b.H
+        upper = sp.triu(M).tocoo()
+        wanted = (upper.row // b.H) * n_blocks + upper.col // b.H
+        pairs = b.pairs[0]
+        if np.isin(wanted, pairs[:, 0] * n_blocks + pairs[:, 1]).all():
+            return replace(self, U=U)
+        return replace(self, U=U, blocks=PointBlocks.of(self.W, self.V.shape[0], U))
 
     def times(self, x: Step) -> Step:
         """H x for one step (tests, and Eq. 21)."""

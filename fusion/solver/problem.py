@@ -18,6 +18,7 @@ from factors.projection import ProjectionFactors
 
 from ..errors import InvalidProblemError
 from ..errors import SingularSystemError
+from .costs import GaussMarkovGPS
 from .models import GraphModel, LeverArmModel, ProjectionModel, ProjectionState, ResidualModel, State, _skew
 from .normal import Step
 
@@ -62,30 +63,36 @@ class FusionProblem:
         fixed: frozenset[int] | set[int] = frozenset(),
         lever_arm: np.ndarray | None = None,
         fast_path: bool = True,
+        gps_error: GaussMarkovGPS | None = None,
+        gps_times: Mapping[int, float] | None = None,
     ) -> None:
         """``lever_arm``: the GPS antenna in the body frame of the GPS-keyed variables (m); the GPS
         then measures t + R l (``models.LeverArmModel``). ``fast_path=False`` keeps GTSAM's generic
-        linearisation even for a graph the compiled path could take (cross-checks)."""
+        linearisation even for a graph the compiled path could take (cross-checks).
+        ``gps_error``: a GPS error correlated in time (beyond the paper), with ``gps_times`` = {GPS key:
+        time (s)}; UBA's and IBA's GPS term is then c^T Q c (``gps_precision``) instead of ||c||^2."""
         fixed = frozenset(int(k) for k in fixed)
         model, state = residual_model(graph, x_star, fixed, fast_path)
-        self._setup(model, state, gps, fixed, lever_arm)
+        self._setup(model, state, gps, fixed, lever_arm, gps_error, gps_times)
         self.__dict__["graph"] = graph
         self.__dict__["x_star_values"] = x_star
 
     @classmethod
     def from_model(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
-                   lever_arm: np.ndarray | None = None) -> "FusionProblem":
+                   lever_arm: np.ndarray | None = None, gps_error: GaussMarkovGPS | None = None,
+                   gps_times: Mapping[int, float] | None = None) -> "FusionProblem":
         """The same problem over arrays: a ``ProjectionModel`` (which holds the fixed keys) and x* as
         a ``ProjectionState``; no GTSAM object is built (``graph`` and ``x_star_values`` on demand).
         This is how the sequence pipeline builds one problem per keyframe."""
         if len(model.factors) == 0:
             raise InvalidProblemError("no image factors: e(x) needs at least one")
         problem = cls.__new__(cls)
-        problem._setup(model, x_star, gps, model.fixed, lever_arm)
+        problem._setup(model, x_star, gps, model.fixed, lever_arm, gps_error, gps_times)
         return problem
 
     def _setup(self, model: ResidualModel, x_star: State, gps: Mapping[int, np.ndarray], fixed: frozenset[int],
-               lever_arm: np.ndarray | None) -> None:
+               lever_arm: np.ndarray | None, gps_error: GaussMarkovGPS | None = None,
+               gps_times: Mapping[int, float] | None = None) -> None:
         if not gps:
             raise InvalidProblemError("no GPS position given")
         self.gps = {}
@@ -116,6 +123,15 @@ class FusionProblem:
                 raise InvalidProblemError(f"position of {name} in x* is not finite")
         self.x1_index = np.concatenate([model.position_index[k] for k in self.gps])
         self.x1_gps = np.concatenate(list(self.gps.values()))
+        self.gps_precision = None  # Q of the GPS term c^T Q c; None: the paper's ||c||^2
+        if gps_error is not None:
+            missing = [gtsam.DefaultKeyFormatter(k) for k in self.gps if gps_times is None or k not in gps_times]
+            if missing:
+                raise InvalidProblemError(f"a GPS error model needs the time of every GPS key; missing: {missing[:5]}")
+            try:
+                self.gps_precision = gps_error.precision(np.array([float(gps_times[k]) for k in self.gps]))
+            except ValueError as exc:
+                raise InvalidProblemError(str(exc)) from exc
         self.e_star = model.error(x_star)
         if not np.isfinite(self.e_star):
             raise InvalidProblemError("e(x*) is not finite (NaN values?)")

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+import scipy.sparse as sp
 
 from ..errors import SingularSystemError
 from .costs import Barrier, PositionConstraint, SquaredGPSDistance
@@ -99,19 +100,33 @@ def _on_x1(problem: FusionProblem, lin: NormalEquations, x1_vector: np.ndarray) 
     return Step(reduced, np.zeros_like(lin.g.points))
 
 
+def _coupled(problem: FusionProblem, lin: NormalEquations, gps: SquaredGPSDistance, scale: float) -> NormalEquations:
+    """H + scale P^T M P with M the GPS term's off-diagonal hessian over x1 (a time-correlated GPS
+    error, ``problem.gps_precision``); H itself for the paper's ||c||^2."""
+    M = gps.hessian_off_diagonal()
+    if M is None:
+        return lin
+    M = M.tocoo()
+    n = len(lin.g.reduced)
+    x1 = problem.x1_index
+    return lin.plus(sp.csr_matrix((scale * M.data, (x1[M.row], x1[M.col])), shape=(n, n)))
+
+
 @dataclass(frozen=True)
 class UBA(Strategy):
     """Unconstrained fusion BA: minimise e_U(x) = e(x) + beta ||x1 - x1_gps||^2 (Eq. 1).
 
     beta = beta_scale * e(x*) / ||c(x*)||^2 (Eq. 22: image and GPS terms equal at x*). The output is
-    discarded (x* returned, accepted = False) if e(x) >= e_t (Sec. 2.5)."""
+    discarded (x* returned, accepted = False) if e(x) >= e_t (Sec. 2.5). With ``problem.gps_precision``
+    Q (a time-correlated GPS error, beyond the paper), ||c||^2 is c^T Q c throughout."""
 
     beta_scale: float = 1.0
     name: ClassVar[str] = "uba"
     weight_parameter: ClassVar[str] = "beta_scale"
 
     def _iterations(self, problem, e_t, c_star):
-        gps = SquaredGPSDistance(self.beta_scale * problem.e_star / float(c_star @ c_star))
+        Q = problem.gps_precision
+        gps = SquaredGPSDistance(self.beta_scale * problem.e_star / SquaredGPSDistance(1.0, Q).value(c_star), Q)
 
         def cost(e, c):
             return e + gps.value(c)
@@ -120,7 +135,7 @@ class UBA(Strategy):
             # (H_U + lam diag(H_U)) Delta = -g_U with H_U = H + 2 beta P^T P, g_U = g + 2 beta P^T c
             gps_diag = _on_x1(problem, lin, gps.hessian_diagonal(c))
             damping = lin.diagonal() * lam + gps_diag * (1.0 + lam)
-            return lin.solve(damping, -(lin.g + _on_x1(problem, lin, gps.gradient(c))))
+            return _coupled(problem, lin, gps, 1.0).solve(damping, -(lin.g + _on_x1(problem, lin, gps.gradient(c))))
 
         x, e, iterations, trace = yield from lm_iterations(
             problem.model, problem.x_star, problem.c_of, cost, step,
@@ -139,21 +154,22 @@ class IBA(Strategy):
 
     gamma = gamma_scale * (e_t - e(x*)) ||c(x*)||^2 / 10 (Eq. 22). Gauss-Newton hessian of Eq. 6; the
     dense rank-one term g~ g~^T is handled by Sherman-Morrison (Eq. 15-17): one factorisation, two
-    right-hand sides. Every accepted x has e(x) < e_t."""
+    right-hand sides. Every accepted x has e(x) < e_t. With ``problem.gps_precision`` Q (beyond the
+    paper), ||c||^2 is c^T Q c throughout."""
 
     gamma_scale: float = 1.0
     name: ClassVar[str] = "iba"
     weight_parameter: ClassVar[str] = "gamma_scale"
 
     def _iterations(self, problem, e_t, c_star):
-        barrier = Barrier(self.gamma_scale * (e_t - problem.e_star) * float(c_star @ c_star) / 10.0, e_t)
-        distance = SquaredGPSDistance(1.0)  # ||c||^2
+        distance = SquaredGPSDistance(1.0, problem.gps_precision)  # ||c||^2 (c^T Q c)
+        barrier = Barrier(self.gamma_scale * (e_t - problem.e_star) * distance.value(c_star) / 10.0, e_t)
 
         def cost(e, c):
             return barrier.value(e) + distance.value(c)
 
         def step(lin, lam, e, c):
-            return iba_step(problem, lin, barrier, lam, e, c)
+            return iba_step(problem, lin, barrier, lam, e, c, distance)
 
         x, e, iterations, trace = yield from lm_iterations(
             problem.model, problem.x_star, problem.c_of, cost, step,
@@ -165,15 +181,15 @@ class IBA(Strategy):
 
 
 def iba_step(problem: FusionProblem, lin: NormalEquations, barrier: Barrier, lam: float, e: float,
-             c: np.ndarray) -> Step:
+             c: np.ndarray, distance: SquaredGPSDistance = SquaredGPSDistance(1.0)) -> Step:
     """Delta solving (H_I + lam diag(H_I)) Delta = -g_I by Eq. 15-17 (Sec. 4.1 listing)."""
     s = barrier.gradient_scale(e)  # gamma / (e_t - e)^2
     g_tilde = lin.g * barrier.rank_one_scale(e)  # Eq. 15
-    two_p = _on_x1(problem, lin, np.full(len(c), 2.0))  # diag(2 P^T P)
-    g_i = lin.g * s + _on_x1(problem, lin, 2.0 * c)  # Eq. 6
+    two_p = _on_x1(problem, lin, distance.hessian_diagonal(c))  # diag(2 P^T P)
+    g_i = lin.g * s + _on_x1(problem, lin, distance.gradient(c))  # Eq. 6
     # H~ = s H + 2 P^T P + lam diag(s H + 2 P^T P + g~ g~^T); solved as s (H + damping / s)
     damping = (two_p + (lin.diagonal() * s + two_p + g_tilde.square()) * lam) * (1.0 / s)
-    ab = lin.solve(damping, Step.stack([-g_i, g_tilde]) * (1.0 / s))
+    ab = _coupled(problem, lin, distance, 1.0 / s).solve(damping, Step.stack([-g_i, g_tilde]) * (1.0 / s))
     a, b = ab.column(0), ab.column(1)
     return a - b * (g_tilde.dot(a) / (1.0 + g_tilde.dot(b)))  # Eq. 17
 
