@@ -167,6 +167,9 @@ def run_spec(label: str, k: int, **extra) -> RunSpec:
             raise InputError(f"study: unknown method {label!r}; a fusion BA ({', '.join(FUSION_METHODS)}) may "
                              f"carry +{' +'.join(VARIANTS)}")
         fields.update(VARIANTS[option])
+    if "markov" in options and ("global" not in options or method not in ("uba", "iba")):
+        raise InputError(f"study: {label!r}: +markov weights the GPS term of the global pass of uba or iba "
+                         "(uba+global+markov, iba+warm+global+markov)")
     return RunSpec(method, k, uncertainty=False, **fields, **extra)
 
 

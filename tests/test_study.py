@@ -138,6 +138,8 @@ def test_resuming_redoes_nothing_and_an_interruption_loses_nothing(tiny_study):
 @pytest.mark.parametrize("argv, message", [
     (["--drives", "moon"], "unknown drive"),
     (["--methods", "sqp"], "unknown method"),
+    (["--methods", "eba+global+markov"], "+markov weights the GPS term"),
+    (["--methods", "iba+markov"], "+markov weights the GPS term"),
     (["--seeds", "0"], "--seeds must be at least 1"),
     (["--k", "forty"], "--k"),
     (["--config", "/nonexistent/study.toml"], "no such config file"),
