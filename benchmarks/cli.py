@@ -185,10 +185,12 @@ def cmd_reproduce(args) -> None:
     from .reproduce import ReproduceConfig, reproduce
 
     config = ReproduceConfig.from_dict(load_toml(args.config) if args.config else {})
-    options = {name: getattr(args, name) for name in ("damping", "gps_keyframes", "final", "gps_bias")}
+    options = {name: getattr(args, name) for name in ("damping", "gps_keyframes", "final", "gps_bias", "gps_bias_tau")}
     config = replace(config, **{name: value for name, value in options.items() if value is not None})
     if config.gps_bias != "none" and config.final != "global":
         raise InputError("--gps-bias markov weights the GPS term of the global pass: it needs --final global")
+    if not config.gps_bias_tau > 0:
+        raise InputError(f"--gps-bias-tau must be > 0 s, got {config.gps_bias_tau}")
     jobs = args.jobs or max(1, os.cpu_count() or 1)
     t0 = time.perf_counter()
     written = reproduce(args.out, config, args.scenario, args.quick, jobs, args.dask_scheduler,
@@ -347,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
                           ("--final", ["none", "global"]), ("--gps-bias", ["none", "markov"])):
         rep.add_argument(flag, choices=choices, help="the fusion runs' option of `gpsfusion run` (beyond the "
                          "paper; default: the config's, else the paper's)")
+    rep.add_argument("--gps-bias-tau", type=float, metavar="SECONDS", help="with --gps-bias markov: its correlation time")
     rep.add_argument("--out", type=Path, required=True)
     rep.add_argument("--update-reference", type=Path, nargs="?", const=Path("benchmarks/reference"),
                      metavar="DIR", help="copy the resulting CSVs into the checkout's reference folder "

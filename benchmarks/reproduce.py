@@ -70,6 +70,7 @@ class ReproduceConfig:
     gps_keyframes: str = PipelineConfig.gps_keyframes
     final: str = PipelineConfig.final
     gps_bias: str = PipelineConfig.gps_bias
+    gps_bias_tau: float = PipelineConfig.gps_bias_tau
 
     @classmethod
     def from_dict(cls, data: dict) -> "ReproduceConfig":
@@ -81,7 +82,7 @@ class ReproduceConfig:
         only UBA and IBA: EBA's constraint has no GPS term to weight)."""
         options = {} if method not in FUSION_METHODS else {
             "damping": self.damping, "gps_keyframes": self.gps_keyframes, "final": self.final,
-            "gps_bias": self.gps_bias if method in ("uba", "iba") else PipelineConfig.gps_bias}
+            **({"gps_bias": self.gps_bias, "gps_bias_tau": self.gps_bias_tau} if method in ("uba", "iba") else {})}
         return RunSpec(method, k, seed=self.seed, uncertainty=False, **options, **fields)
 
 

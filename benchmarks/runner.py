@@ -78,7 +78,7 @@ class RunSpec:
         gps = "" if self.gps_keyframes == PipelineConfig.gps_keyframes else f"_{self.gps_keyframes}"
         final = "" if self.final == PipelineConfig.final else f"_{self.final}"
         bias = "" if self.gps_bias == PipelineConfig.gps_bias else f"_{self.gps_bias}"
-        if self.gps_bias_tau != PipelineConfig.gps_bias_tau:
+        if bias and self.gps_bias_tau != PipelineConfig.gps_bias_tau:
             bias += f"_tau{self.gps_bias_tau:g}"
         return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}{damping}{gps}{final}{bias}"
 

@@ -125,9 +125,9 @@ def test_paper_claims_are_checked():
 def test_plan_carries_the_options_beyond_the_paper_to_the_fusion_runs():
     """reproduce --damping warm --final global --gps-bias markov: every fusion run (and the weight
     sweep) with the options, the bias on UBA and IBA only; the other methods as they are."""
-    config = ReproduceConfig(damping="warm", final="global", gps_bias="markov")
+    config = ReproduceConfig(damping="warm", final="global", gps_bias="markov", gps_bias_tau=20.0)
     names = {s.name for s in plan(config)}
-    assert {"sfm_k40", "gps_k40", "isam2_k40", "ekf_k40", "uba_k40_warm_global_markov", "iba_k30_warm_global_markov",
-            "eba_k40_warm_global", "iba_k40_w0.1_warm_global_markov"} <= names
+    assert {"sfm_k40", "gps_k40", "isam2_k40", "ekf_k40", "uba_k40_warm_global_markov_tau20",
+            "iba_k30_warm_global_markov_tau20", "eba_k40_warm_global", "iba_k40_w0.1_warm_global_markov_tau20"} <= names
     assert not any(n.startswith("eba") and n.endswith("markov") for n in names)
     assert main(["reproduce", "--gps-bias", "markov", "--out", "unused"]) == 2
