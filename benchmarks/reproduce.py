@@ -80,9 +80,11 @@ class ReproduceConfig:
     def spec(self, method: str, k: int, **fields) -> RunSpec:
         """The run of ``method`` at window size ``k``; a fusion BA carries the options (``gps_bias``
         only UBA and IBA: EBA's constraint has no GPS term to weight)."""
-        options = {} if method not in FUSION_METHODS else {
-            "damping": self.damping, "gps_keyframes": self.gps_keyframes, "final": self.final,
-            **({"gps_bias": self.gps_bias, "gps_bias_tau": self.gps_bias_tau} if method in ("uba", "iba") else {})}
+        options = {}
+        if method in FUSION_METHODS:
+            options.update(damping=self.damping, gps_keyframes=self.gps_keyframes, final=self.final)
+        if method in ("uba", "iba"):
+            options.update(gps_bias=self.gps_bias, gps_bias_tau=self.gps_bias_tau)
         return RunSpec(method, k, seed=self.seed, uncertainty=False, **options, **fields)
 
 
