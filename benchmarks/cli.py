@@ -116,7 +116,7 @@ def cmd_run(args) -> None:
                    registration_distance=args.registration_distance, refit_distance=args.refit_distance,
                    lever_arm=None if args.lever_arm is None else tuple(args.lever_arm), damping=args.damping,
                    gps_keyframes=args.gps_keyframes, final=args.final, gps_bias=args.gps_bias,
-                   gps_bias_tau=args.gps_bias_tau)
+                   gps_bias_tau=args.gps_bias_tau, final_weight_scale=args.final_weight_scale)
     if args.images is not None:
         scenario, fps = _image_scenario(args)
     else:
@@ -185,12 +185,17 @@ def cmd_reproduce(args) -> None:
     from .reproduce import ReproduceConfig, reproduce
 
     config = ReproduceConfig.from_dict(load_toml(args.config) if args.config else {})
-    options = {name: getattr(args, name) for name in ("damping", "gps_keyframes", "final", "gps_bias", "gps_bias_tau")}
+    options = {name: getattr(args, name)
+               for name in ("damping", "gps_keyframes", "final", "gps_bias", "gps_bias_tau", "final_weight_scale")}
     config = replace(config, **{name: value for name, value in options.items() if value is not None})
     if config.gps_bias != "none" and config.final != "global":
         raise InputError("--gps-bias markov weights the GPS term of the global pass: it needs --final global")
     if not config.gps_bias_tau > 0:
         raise InputError(f"--gps-bias-tau must be > 0 s, got {config.gps_bias_tau}")
+    if not config.final_weight_scale > 0:
+        raise InputError(f"--final-weight-scale must be > 0, got {config.final_weight_scale}")
+    if config.final_weight_scale != 1.0 and config.final != "global":
+        raise InputError("--final-weight-scale scales the weight of the global pass: it needs --final global")
     jobs = args.jobs or max(1, os.cpu_count() or 1)
     t0 = time.perf_counter()
     written = reproduce(args.out, config, args.scenario, args.quick, jobs, args.dask_scheduler,
@@ -336,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "bias, eliminated: c^T Q c instead of ||c||^2 (beyond the paper)")
     run.add_argument("--gps-bias-tau", type=float, default=PipelineConfig.gps_bias_tau, metavar="SECONDS",
                      help="the bias's correlation time (default %(default)g s: the simulated receiver's)")
+    run.add_argument("--final-weight-scale", type=float, default=PipelineConfig.final_weight_scale, metavar="S",
+                     help="the global pass's beta (UBA) or gamma (IBA) of Eq. 22 times this (default %(default)g; "
+                          "gamma x 10: a weaker pull to the GPS)")
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
 
@@ -350,6 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
         rep.add_argument(flag, choices=choices, help="the fusion runs' option of `gpsfusion run` (beyond the "
                          "paper; default: the config's, else the paper's)")
     rep.add_argument("--gps-bias-tau", type=float, metavar="SECONDS", help="with --gps-bias markov: its correlation time")
+    rep.add_argument("--final-weight-scale", type=float, metavar="S",
+                     help="with --final global: the global pass's beta (UBA) or gamma (IBA) times this")
     rep.add_argument("--out", type=Path, required=True)
     rep.add_argument("--update-reference", type=Path, nargs="?", const=Path("benchmarks/reference"),
                      metavar="DIR", help="copy the resulting CSVs into the checkout's reference folder "

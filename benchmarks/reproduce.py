@@ -71,6 +71,7 @@ class ReproduceConfig:
     final: str = PipelineConfig.final
     gps_bias: str = PipelineConfig.gps_bias
     gps_bias_tau: float = PipelineConfig.gps_bias_tau
+    final_weight_scale: float = PipelineConfig.final_weight_scale
 
     @classmethod
     def from_dict(cls, data: dict) -> "ReproduceConfig":
@@ -79,12 +80,13 @@ class ReproduceConfig:
 
     def spec(self, method: str, k: int, **fields) -> RunSpec:
         """The run of ``method`` at window size ``k``; a fusion BA carries the options (``gps_bias``
-        only UBA and IBA: EBA's constraint has no GPS term to weight)."""
+        and ``final_weight_scale`` only UBA and IBA: EBA's constraint has no GPS term to weight)."""
         options = {}
         if method in FUSION_METHODS:
             options.update(damping=self.damping, gps_keyframes=self.gps_keyframes, final=self.final)
         if method in ("uba", "iba"):
-            options.update(gps_bias=self.gps_bias, gps_bias_tau=self.gps_bias_tau)
+            options.update(gps_bias=self.gps_bias, gps_bias_tau=self.gps_bias_tau,
+                           final_weight_scale=self.final_weight_scale)
         return RunSpec(method, k, seed=self.seed, uncertainty=False, **options, **fields)
 
 

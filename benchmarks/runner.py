@@ -64,6 +64,7 @@ class RunSpec:
     final: str = PipelineConfig.final  # "global": a constrained BA over the whole map at the end
     gps_bias: str = PipelineConfig.gps_bias  # "markov": the global pass's GPS term with a Gauss-Markov bias
     gps_bias_tau: float = PipelineConfig.gps_bias_tau  # s: its correlation time
+    final_weight_scale: float = PipelineConfig.final_weight_scale  # the global pass's beta or gamma times this
 
     @property
     def name(self) -> str:
@@ -80,7 +81,10 @@ class RunSpec:
         bias = "" if self.gps_bias == PipelineConfig.gps_bias else f"_{self.gps_bias}"
         if bias and self.gps_bias_tau != PipelineConfig.gps_bias_tau:
             bias += f"_tau{self.gps_bias_tau:g}"
-        return f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}{damping}{gps}{final}{bias}"
+        final_weight = "" if self.final_weight_scale == PipelineConfig.final_weight_scale \
+            else f"_fw{self.final_weight_scale:g}"
+        return (f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}{damping}{gps}{final}{bias}"
+                f"{final_weight}")
 
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
@@ -89,7 +93,8 @@ def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
                             refit_distance=spec.refit_distance,
                             lever_arm=None if spec.lever_arm is None else tuple(spec.lever_arm),
                             uncertainty=spec.uncertainty, damping=spec.damping, gps_keyframes=spec.gps_keyframes,
-                            final=spec.final, gps_bias=spec.gps_bias, gps_bias_tau=spec.gps_bias_tau)
+                            final=spec.final, gps_bias=spec.gps_bias, gps_bias_tau=spec.gps_bias_tau,
+                            final_weight_scale=spec.final_weight_scale)
     if spec.lever_arm is not None and spec.method not in ("sfm", *FUSION_METHODS):
         raise InputError(f"--lever-arm is for the fusion pipeline (sfm, {', '.join(FUSION_METHODS)}), "
                          f"not {spec.method}")

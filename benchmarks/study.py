@@ -25,6 +25,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import time
 from dataclasses import dataclass, field, replace
@@ -152,9 +153,11 @@ def worlds(config: StudyConfig) -> list[World]:
     return [World(d, s) for s in range(1, config.seeds + 1) for d in config.drives]
 
 
-# the options a fusion method's label may carry: "eba+window+warm+global", "iba+global+markov" (beyond the paper)
+# the options a fusion method's label may carry: "eba+window+warm+global", "iba+global+markov" (beyond the paper);
+# and "fwS": the global pass's weight (beta or gamma) times S, "iba+warm+global+fw10"
 VARIANTS = {"window": {"gps_keyframes": "window"}, "warm": {"damping": "warm"}, "global": {"final": "global"},
             "markov": {"gps_bias": "markov"}}
+FINAL_WEIGHT = re.compile(r"fw(\d+(?:\.\d+)?(?:e-?\d+)?)")
 
 
 def run_spec(label: str, k: int, **extra) -> RunSpec:
@@ -163,13 +166,17 @@ def run_spec(label: str, k: int, **extra) -> RunSpec:
     method, *options = label.split("+")
     fields: dict = {}
     for option in options:
-        if method not in FUSION_METHODS or option not in VARIANTS:
+        weight = FINAL_WEIGHT.fullmatch(option)
+        if method not in FUSION_METHODS or not (option in VARIANTS or weight):
             raise InputError(f"study: unknown method {label!r}; a fusion BA ({', '.join(FUSION_METHODS)}) may "
-                             f"carry +{' +'.join(VARIANTS)}")
-        fields.update(VARIANTS[option])
-    if "markov" in options and ("global" not in options or method not in ("uba", "iba")):
-        raise InputError(f"study: {label!r}: +markov weights the GPS term of the global pass of uba or iba "
-                         "(uba+global+markov, iba+warm+global+markov)")
+                             f"carry +{' +'.join(VARIANTS)} +fwS (S: the global pass's weight scale)")
+        fields.update(VARIANTS[option] if option in VARIANTS else {"final_weight_scale": float(weight[1])})
+    for option, what in (("markov", "weights the GPS term"), ("fw", "scales the weight")):
+        if any(o.startswith(option) for o in options) and ("global" not in options or method not in ("uba", "iba")):
+            raise InputError(f"study: {label!r}: +{option} {what} of the global pass of uba or iba "
+                             f"(uba+global+{option}..., iba+warm+global+{option}...)")
+    if fields.get("final_weight_scale", 1.0) <= 0:
+        raise InputError(f"study: {label!r}: the global pass's weight scale must be > 0")
     return RunSpec(method, k, uncertainty=False, **fields, **extra)
 
 

@@ -253,6 +253,32 @@ def test_the_global_pass_keeps_e_below_e_t(drive, method):
 
 
 @pytest.mark.slow
+def test_a_larger_global_weight_scale_pulls_iba_less_towards_the_gps(drive):
+    """final_weight_scale multiplies the global pass's gamma (Eq. 22): a stronger barrier, so the
+    converged pass ends with a smaller e and farther from the GPS, and still below e_t."""
+    import copy
+    from dataclasses import replace
+
+    from fusion import IBA
+    from fusion.sequence import FusionPipeline, PipelineConfig, run_sequence
+
+    pipeline = FusionPipeline(drive.calibration, IBA(), PipelineConfig(k=30, final="global"))
+    pipeline.finish = lambda: None  # the sequence only; each copy below runs its own pass
+    run_sequence(pipeline, drive)
+    passes = {}
+    for scale in (1.0, 10.0):
+        copied = copy.deepcopy(pipeline)
+        copied.config = replace(copied.config, final_weight_scale=scale)
+        FusionPipeline.finish(copied)
+        passes[scale] = copied.final_pass
+    for scale, final in passes.items():
+        assert final["accepted"] and final["weight_scale"] == scale, final
+        assert final["e_ratio"] < final["e_t_ratio"] and final["iterations"] < final["max_iterations"]
+    assert passes[10.0]["e_ratio"] < passes[1.0]["e_ratio"]
+    assert passes[10.0]["gps_distance_rms_final_m"] > passes[1.0]["gps_distance_rms_final_m"]
+
+
+@pytest.mark.slow
 def test_the_global_pass_solved_sparse_equals_dense(drive, monkeypatch):
     """The whole map's reduced system solved as a band (as on a long drive) or dense: the same pass."""
     import fusion.solver.models as models

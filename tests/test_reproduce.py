@@ -131,3 +131,6 @@ def test_plan_carries_the_options_beyond_the_paper_to_the_fusion_runs():
             "iba_k30_warm_global_markov_tau20", "eba_k40_warm_global", "iba_k40_w0.1_warm_global_markov_tau20"} <= names
     assert not any(n.startswith("eba") and n.endswith("markov") for n in names)
     assert main(["reproduce", "--gps-bias", "markov", "--out", "unused"]) == 2
+    names = {s.name for s in plan(ReproduceConfig(final="global", final_weight_scale=10.0))}
+    assert {"uba_k40_global_fw10", "iba_k30_global_fw10", "eba_k40_global", "iba_k40_w0.1_global_fw10"} <= names
+    assert main(["reproduce", "--final-weight-scale", "10", "--out", "unused"]) == 2

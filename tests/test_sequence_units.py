@@ -120,3 +120,20 @@ def test_gps_bias_markov_is_for_the_global_pass_of_uba_and_iba():
         FusionPipeline(camera, IBA(), PipelineConfig(final="global", gps_bias="random"))
     with pytest.raises(FusionError, match="gps_bias_tau must be > 0"):
         FusionPipeline(camera, IBA(), PipelineConfig(final="global", gps_bias="markov", gps_bias_tau=0.0))
+
+
+def test_final_weight_scale_is_for_the_global_pass_of_uba_and_iba():
+    """The global pass's weight scale changes nothing elsewhere: refused with a one-line error."""
+    from fusion import EBA, IBA, UBA
+    from fusion.errors import FusionError
+
+    camera = Calibration(400.0, 400.0, 320.0, 176.0)
+    for strategy in (UBA(), IBA()):
+        FusionPipeline(camera, strategy, PipelineConfig(final="global", final_weight_scale=10.0))
+    for strategy, config in ((IBA(), PipelineConfig(final_weight_scale=10.0)),
+                             (EBA(), PipelineConfig(final="global", final_weight_scale=10.0))):
+        with pytest.raises(FusionError, match="final_weight_scale scales the weight of the global pass"):
+            FusionPipeline(camera, strategy, config)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(FusionError, match="final_weight_scale must be a positive number"):
+            FusionPipeline(camera, IBA(), PipelineConfig(final="global", final_weight_scale=bad))

@@ -143,6 +143,7 @@ class PipelineConfig:
     final: str = "none"  # "global": one constrained BA over the whole map after the last keyframe (beyond the paper)
     gps_bias: str = "none"  # "markov": the global pass's GPS term models a Gauss-Markov bias (UBA, IBA; beyond the paper)
     gps_bias_tau: float = 30.0  # s: its correlation time (that of the simulated receiver's error)
+    final_weight_scale: float = 1.0  # the global pass's beta (UBA) or gamma (IBA) times this (beyond the paper)
     uncertainty: bool = True  # each keyframe's position covariance in its window (keyframes.csv sigma_h_m)
     sfm: SfMConfig = SfMConfig()
 
@@ -225,6 +226,11 @@ class FusionPipeline:
                               "(final 'global'); a window's fusion has one GPS key, EBA no GPS term")
         if config.gps_bias == "markov" and not config.gps_bias_tau > 0:
             raise FusionError(f"gps_bias_tau must be > 0 s, got {config.gps_bias_tau!r}")
+        if not (np.isfinite(config.final_weight_scale) and config.final_weight_scale > 0):
+            raise FusionError(f"final_weight_scale must be a positive number, got {config.final_weight_scale!r}")
+        if config.final_weight_scale != 1.0 and (config.final != "global" or not isinstance(strategy, (UBA, IBA))):
+            raise FusionError("final_weight_scale scales the weight of the global pass of UBA or IBA (final "
+                              "'global'); EBA has no weight")
         self._gps_error = GaussMarkovGPS(config.gps_bias_tau) if config.gps_bias == "markov" else None
         self.final_pass: dict | None = None  # what the global pass did (summary.json)
 
@@ -266,6 +272,9 @@ class FusionPipeline:
         if not gps:
             return
         strategy = replace(self.strategy, **GLOBAL_PASS.get(self.strategy.name, {}))  # another strategy: its own
+        if self.config.final_weight_scale != 1.0:  # Eq. 22's weight of the whole map's pass, scaled
+            weight = strategy.weight_parameter
+            strategy = replace(strategy, **{weight: getattr(strategy, weight) * self.config.final_weight_scale})
         try:
             times = {int(X(int(i))): sfm.times[i] for i in window.free} if self._gps_error is not None else None
             problem = FusionProblem.from_model(window.model, window.state, gps, gps_error=self._gps_error,
@@ -279,7 +288,8 @@ class FusionPipeline:
             sfm.write_back(window, result.x)
         n_obs = len(window.factors)
         self.final_pass = {
-            "strategy": strategy.name, "accepted": result.accepted, "iterations": result.iterations,
+            "strategy": strategy.name, "weight_scale": self.config.final_weight_scale,
+            "accepted": result.accepted, "iterations": result.iterations,
             "max_iterations": strategy.max_iterations,
             "keyframes": int(len(free)), "gps_keys": len(gps), "observations": n_obs, "near_observations_dropped": near,
             "rms_px_start": float(np.sqrt(result.e_star / n_obs)), "rms_px_final": float(np.sqrt(result.e_final / n_obs)),
