@@ -154,6 +154,16 @@ def test_bad_study_options_are_one_line_errors(tmp_path, capsys, argv, message):
     assert len(err) == 1 and message in err[0] and "Traceback" not in err[0], err
 
 
+def test_a_method_label_carries_its_options():
+    from benchmarks.study import run_spec
+
+    spec = run_spec("iba+warm+global+fw10", 40)
+    assert (spec.damping, spec.final, spec.final_weight_scale) == ("warm", "global", 10.0)
+    assert spec.name == "iba_k40_warm_global_fw10"
+    assert run_spec("uba+global+markov+fw0.5", 30).name == "uba_k30_global_markov_fw0.5"
+    assert run_spec("iba+global", 40).final_weight_scale == 1.0
+
+
 def test_an_unreadable_study_config(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_bytes(b"seeds = [\x00")
