@@ -236,12 +236,13 @@ class IncrementalSfM:
         observations in ``observers`` too (fixed poses) and in every other keyframe of ``free``."""
         free = np.asarray(free)
         observers = free if observers is None else np.asarray(observers)
-        pts = np.unique(np.concatenate([self.obs[k].point[(self.obs[k].point >= 0) & self.obs[k].inlier]
-                                        for k in free] + [np.zeros(0, int)]))
-        pts = pts[self.alive[pts]]
-        in_window = np.zeros(len(self.points), bool)
-        in_window[pts] = True
-        cam_idx, pt_idx, uv = [], [], []
+        in_window = np.zeros(len(self.points), bool)  # a mask, not np.unique: ~1 ms less per window
+        for k in free:
+            o = self.obs[k]
+            in_window[o.point[(o.point >= 0) & o.inlier]] = True
+        in_window &= self.alive
+        pts = np.flatnonzero(in_window)
+        cam_idx, pt_idx, uv, seen = [], [], [], []
         for k in np.union1d(free, observers):
             o = self.obs[k]
             sel = np.flatnonzero(o.inlier & (o.point >= 0))
@@ -249,10 +250,12 @@ class IncrementalSfM:
             cam_idx.append(np.full(len(sel), k))
             pt_idx.append(o.point[sel])
             uv.append(o.uv[sel])
+            if len(sel):
+                seen.append(k)
         cam_idx, pt_idx, uv = np.concatenate(cam_idx), np.concatenate(pt_idx), np.concatenate(uv)
         if not len(cam_idx):  # e.g. a pose predicted while turning in place, with nothing triangulated
             raise SfMFailure(f"keyframes {free[0]}-{free[-1]}: no reconstructed point in view, no BA possible")
-        fixed = np.setdiff1d(np.unique(cam_idx), free)
+        fixed = np.setdiff1d(seen, free)
         cams = np.r_[free, fixed]
         cam_keys, pt_keys = _keys(X, cams), _keys(L, pts)
         factors = ProjectionFactors(_keys(X, cam_idx), _keys(L, pt_idx), uv,

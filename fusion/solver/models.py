@@ -51,9 +51,14 @@ class ResidualModel(Protocol):
 
 def _lookup(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
     """Index into ``keys`` of each of ``wanted``; InvalidProblemError if one is missing."""
+    if np.all(keys[1:] > keys[:-1]):  # sorted already (a map window's points): no argsort
+        pos = np.minimum(np.searchsorted(keys, wanted), max(len(keys) - 1, 0))
+        if len(keys) == 0 or not np.array_equal(keys[pos], wanted):
+            raise InvalidProblemError("a factor refers to a key that has no value")
+        return pos
     order = np.argsort(keys)
     pos = np.minimum(np.searchsorted(keys[order], wanted), max(len(keys) - 1, 0))
-    if len(keys) == 0 or not np.array_equal(keys[order][pos], wanted):
+    if not np.array_equal(keys[order][pos], wanted):
         raise InvalidProblemError("a factor refers to a key that has no value")
     return order[pos]
 
@@ -110,9 +115,8 @@ class ProjectionModel:
         self._w_block[coupled] = block
         self._W_indices = pairs % max(npt, 1)
         self._W_indptr = np.searchsorted(pairs // max(npt, 1), np.arange(nc + 1))
-        W_pattern = sp.bsr_matrix((np.zeros((len(pairs), 6, 3)), self._W_indices, self._W_indptr),
-                                  shape=(6 * nc, 3 * npt))
-        self._blocks = PointBlocks.of(W_pattern, npt)  # the same for every linearisation of this window
+        # the same for every linearisation of this window
+        self._blocks = PointBlocks.of_pattern(6, 6 * nc, self._W_indptr, self._W_indices, npt)
         block = np.arange(nc).repeat(36)  # the entries of U's 6 x 6 diagonal blocks, row-major
         self._U_index = (6 * block + np.tile(np.arange(6).repeat(6), nc), 6 * block + np.tile(np.arange(6), 6 * nc))
 

@@ -95,15 +95,22 @@ class PointBlocks:
 
     @classmethod
     def of(cls, W: sp.bsr_matrix, n_points: int, U: sp.spmatrix | None = None) -> "PointBlocks":
-        h = W.blocksize[0]
-        block_row = h * np.repeat(np.arange(len(W.indptr) - 1), np.diff(W.indptr))
-        by_point = np.argsort(W.indices, kind="stable")
-        point_ptr = np.searchsorted(W.indices[by_point], np.arange(n_points + 1))
         coupled = np.zeros((0, 2), np.int64)
+        h = W.blocksize[0]
         if U is not None and sp.issparse(U):
             upper = sp.triu(U).tocoo()
             coupled = np.unique(np.column_stack([upper.row // h, upper.col // h]), axis=0)
-        return cls(h, W.shape[0], block_row, by_point, point_ptr, coupled)
+        return cls.of_pattern(h, W.shape[0], W.indptr, W.indices, n_points, coupled)
+
+    @classmethod
+    def of_pattern(cls, h: int, n_rows: int, indptr: np.ndarray, indices: np.ndarray, n_points: int,
+                   coupled: np.ndarray | None = None) -> "PointBlocks":
+        """From W's BSR pattern alone (``indptr``, ``indices``: the point of each (h, 3) block)."""
+        coupled = np.zeros((0, 2), np.int64) if coupled is None else coupled
+        block_row = h * np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+        by_point = np.argsort(indices, kind="stable")
+        point_ptr = np.searchsorted(indices[by_point], np.arange(n_points + 1))
+        return cls(h, n_rows, block_row, by_point, point_ptr, coupled)
 
     @cached_property
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
