@@ -14,7 +14,7 @@ from .solver import (EBA, IBA, STRATEGIES, UBA, FusionOptimizer, FusionProblem, 
                      IterationRecord, Strategy, make_strategy, minimise, refine)
 
 __all__ = [
-    "EBA", "IBA", "UBA", "STRATEGIES", "FusionError", "FusionOptimizer", "FusionProblem", "FusionResult", "GaussMarkovGPS",
-    "InputError", "InvalidProblemError", "IterationRecord", "SingularSystemError", "Strategy", "make_strategy",
+    "EBA", "IBA", "UBA", "STRATEGIES", "FusionError", "FusionOptimizer", "FusionProblem", "FusionResult",
+    "GaussMarkovGPS", "InputError", "InvalidProblemError", "IterationRecord", "SingularSystemError", "Strategy", "make_strategy",
     "minimise", "refine",
 ]

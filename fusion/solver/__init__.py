@@ -12,5 +12,5 @@ from .optimizer import FusionOptimizer, minimise
 from .problem import FusionProblem, FusionResult, IterationRecord
 from .strategies import EBA, IBA, STRATEGIES, UBA, Strategy, make_strategy, refine
 
-__all__ = ["EBA", "IBA", "STRATEGIES", "UBA", "FusionOptimizer", "GaussMarkovGPS", "FusionProblem", "FusionResult", "IterationRecord",
-           "Strategy", "bundle_adjust", "levenberg_marquardt", "make_strategy", "minimise", "refine"]
+__all__ = ["EBA", "IBA", "STRATEGIES", "UBA", "FusionOptimizer", "FusionProblem", "FusionResult", "GaussMarkovGPS",
+           "IterationRecord", "Strategy", "bundle_adjust", "levenberg_marquardt", "make_strategy", "minimise", "refine"]

@@ -51,16 +51,12 @@ class ResidualModel(Protocol):
 
 def _lookup(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
     """Index into ``keys`` of each of ``wanted``; InvalidProblemError if one is missing."""
-    if np.all(keys[1:] > keys[:-1]):  # sorted already (a map window's points): no argsort
-        pos = np.minimum(np.searchsorted(keys, wanted), max(len(keys) - 1, 0))
-        if len(keys) == 0 or not np.array_equal(keys[pos], wanted):
-            raise InvalidProblemError("a factor refers to a key that has no value")
-        return pos
-    order = np.argsort(keys)
-    pos = np.minimum(np.searchsorted(keys[order], wanted), max(len(keys) - 1, 0))
-    if not np.array_equal(keys[order][pos], wanted):
+    order = None if np.all(keys[1:] > keys[:-1]) else np.argsort(keys)  # a map window's keys come sorted
+    ordered = keys if order is None else keys[order]
+    pos = np.minimum(np.searchsorted(ordered, wanted), max(len(keys) - 1, 0))
+    if len(keys) == 0 or not np.array_equal(ordered[pos], wanted):
         raise InvalidProblemError("a factor refers to a key that has no value")
-    return order[pos]
+    return pos if order is None else order[pos]
 
 
 # --------------------------------------------------------------------------------------------------
