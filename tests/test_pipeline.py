@@ -204,6 +204,20 @@ def test_rejected_steps_are_counted(runs):
 
 
 @pytest.mark.slow
+def test_warm_damping_is_the_papers_until_a_fusion_hands_on_its_lambda(drive, runs, tmp_path):
+    """--damping warm (beyond the paper) changes no report up to and including the first fusion (it
+    has no previous lambda to start from: the paper's 1e-3), to the bit; the later ones start from the
+    last accepted lambda (test_warm_damping_starts_from_the_last_accepted_lambda)."""
+    run(RunSpec("iba", k=30, damping="warm"), drive, tmp_path / "warm")
+    paper = pd.read_csv(runs["iba"][1] / "keyframes.csv")
+    warm = pd.read_csv(tmp_path / "warm" / "keyframes.csv")
+    first = int(np.flatnonzero(paper["status"] == "fused")[0])
+    reported = ["status", "rms_px", "alpha", "accepted", "iterations", "rejected_steps", "gps_distance_m"]
+    pd.testing.assert_frame_equal(warm.loc[:first, reported], paper.loc[:first, reported], check_exact=True)
+    assert not warm[reported].equals(paper[reported])  # from the second fusion on, another lambda
+
+
+@pytest.mark.slow
 def test_eba_statuses_and_alpha(runs):
     rows = pd.read_csv(runs["eba"][1] / "keyframes.csv")
     fused = rows[rows.status == "fused"]
