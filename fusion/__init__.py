@@ -15,6 +15,6 @@ from .solver import (EBA, IBA, STRATEGIES, UBA, FusionOptimizer, FusionProblem, 
 
 __all__ = [
     "EBA", "IBA", "UBA", "STRATEGIES", "FusionError", "FusionOptimizer", "FusionProblem", "FusionResult",
-    "GaussMarkovGPS", "InputError", "InvalidProblemError", "IterationRecord", "SingularSystemError", "Strategy", "make_strategy",
-    "minimise", "refine",
+    "GaussMarkovGPS", "InputError", "InvalidProblemError", "IterationRecord", "SingularSystemError", "Strategy",
+    "make_strategy", "minimise", "refine",
 ]
