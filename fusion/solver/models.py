@@ -103,16 +103,16 @@ class ProjectionModel:
         self.position_index = {int(self.camera_keys[c]): 6 * s + np.arange(3, 6) for s, c in enumerate(self.free_cams)}
         self._camera_row = {int(k): i for i, k in enumerate(self.camera_keys)}
 
-        # blocks of W: one per (free camera, free point) pair, sorted by camera then point (BSR)
+        # blocks of W: one per (free camera, free point) pair; the pattern (BSR: sorted by camera then
+        # point) is the same for every linearisation of this window, the blocks are stored by point
         c, p = self.cam_slot[self.obs_camera], self.pt_slot[self.obs_point]
         coupled = (c >= 0) & (p >= 0)
         pairs, block = np.unique(c[coupled].astype(np.int64) * npt + p[coupled], return_inverse=True)
+        indices = pairs % max(npt, 1)
+        indptr = np.searchsorted(pairs // max(npt, 1), np.arange(nc + 1))
+        self._blocks = PointBlocks.of_pattern(6, 6 * nc, indptr, indices, npt)
         self._w_block = np.full(len(factors), -1)
-        self._w_block[coupled] = block
-        self._W_indices = pairs % max(npt, 1)
-        self._W_indptr = np.searchsorted(pairs // max(npt, 1), np.arange(nc + 1))
-        # the same for every linearisation of this window
-        self._blocks = PointBlocks.of_pattern(6, 6 * nc, self._W_indptr, self._W_indices, npt)
+        self._w_block[coupled] = self._blocks.bsr_order[block]
         block = np.arange(nc).repeat(36)  # the entries of U's 6 x 6 diagonal blocks, row-major
         self._U_index = (6 * block + np.tile(np.arange(6).repeat(6), nc), 6 * block + np.tile(np.arange(6), 6 * nc))
 
@@ -164,14 +164,13 @@ class ProjectionModel:
         nc, npt = len(self.free_cams), len(self.free_pts)
         _, U_blocks, g_c, V, g_p, W_blocks = self.factors.normal_equations(
             state.R, state.t, state.points, self.obs_camera, self.obs_point, self.cam_slot, self.pt_slot,
-            self._w_block, nc, npt, len(self._W_indices))
+            self._w_block, nc, npt, len(self._blocks.indices))
         if 6 * nc > DENSE_LIMIT:  # a long sequence: U block-diagonal and sparse, the reduced system a band
             U = sp.bsr_matrix((U_blocks, np.arange(nc), np.arange(nc + 1)), shape=(6 * nc, 6 * nc))
         else:
             U = np.zeros((6 * nc, 6 * nc))
             U[self._U_index] = U_blocks.ravel()  # a pose block only meets itself: U is block-diagonal
-        W = sp.bsr_matrix((W_blocks, self._W_indices, self._W_indptr), shape=(6 * nc, 3 * npt))
-        return NormalEquations(U=U, W=W, V=V, g=Step(g_c.ravel(), g_p), blocks=self._blocks)
+        return NormalEquations(U=U, W_blocks=W_blocks, V=V, g=Step(g_c.ravel(), g_p), blocks=self._blocks)
 
     def retract(self, state: ProjectionState, step: Step) -> ProjectionState:
         d = step.reduced.reshape(-1, 6)
@@ -434,9 +433,9 @@ class GraphModel:
                 cols += partners
         w_indptr = np.searchsorted(np.asarray(rows, np.int64), np.arange(self.nr // H + 1))
         w_indices = np.asarray(cols, np.int64)
-        W = sp.bsr_matrix((np.zeros((len(w_indices), H, 3)), w_indices, w_indptr), shape=(self.nr, 3 * len(point_index)))
         pose_base = np.array([self._our_offset[k] + 3 for k in poses], np.int64)
-        return _GraphLayout(our_col, pose_of, pose_base, poses, w_indptr, w_indices, PointBlocks.of(W, len(point_index)))
+        blocks = PointBlocks.of_pattern(H, self.nr, w_indptr, w_indices, len(point_index))
+        return _GraphLayout(our_col, pose_of, pose_base, poses, w_indptr, w_indices, blocks)
 
     def linearize(self, values: gtsam.Values) -> NormalEquations:
         """GTSAM linearises (whitened Jacobian triplets); one compiled pass over its rows charts them
@@ -456,8 +455,8 @@ class GraphModel:
         gs = Step(g[:nr], g[nr:].reshape(-1, 3))
         if not dense:  # a large graph: U stays sparse, the reduced system is banded
             U_sparse = sp.csr_matrix((u_vals, (u_rows, u_cols)), shape=(nr, nr))
-            return NormalEquations(U=U_sparse, W=W, V=V, g=gs, blocks=PointBlocks.of(W, npt, U_sparse))
-        return NormalEquations(U=U, W=W, V=V, g=gs, blocks=layout.blocks)
+            return NormalEquations.from_bsr(U_sparse, W, V, gs, layout.blocks.coupling(U_sparse))
+        return NormalEquations.from_bsr(U, W, V, gs, layout.blocks)
 
     def retract(self, values: gtsam.Values, step: Step) -> gtsam.Values:
         delta = gtsam.VectorValues()
@@ -543,17 +542,16 @@ class LeverArmModel:
         U = T.T @ lin.U @ T
         U = U if sp.issparse(lin.U) else np.asarray(U)
         g = T.T @ lin.g.reduced
-        if lin.W.blocksize[0] == 6:  # each pose's 6 rows are whole blocks: the pattern stays
-            data = lin.W.data.copy()
+        b = lin.blocks
+        if b.H == 6:  # each pose's 6 rows are whole blocks: the pattern stays
+            data = lin.W_blocks.copy()
             for w, u, A in self._blocks(state):
                 row_block = w[0] // 6
-                blocks = slice(lin.W.indptr[row_block], lin.W.indptr[row_block + 1])
+                blocks = b.bsr_order[b.indptr[row_block]:b.indptr[row_block + 1]]
                 data[blocks, :3, :] += np.einsum("ji,bjk->bik", A, data[blocks, 3:, :])
-            W = sp.bsr_matrix((data, lin.W.indices, lin.W.indptr), shape=lin.W.shape)
-            return NormalEquations(U=U, W=W, V=lin.V, g=Step(g, lin.g.points), blocks=lin.blocks)
+            return NormalEquations(U=U, W_blocks=data, V=lin.V, g=Step(g, lin.g.points), blocks=b)
         W = sp.bsr_matrix((T.T @ lin.W.tocsr()).tocsr(), blocksize=(1, 3))
-        blocks = PointBlocks.of(W, lin.V.shape[0], U) if sp.issparse(U) else None
-        return NormalEquations(U=U, W=W, V=lin.V, g=Step(g, lin.g.points), blocks=blocks)
+        return NormalEquations.from_bsr(U, W, lin.V, Step(g, lin.g.points))
 
     def retract(self, state: State, step: Step) -> State:
         """The antenna moves by u exactly: the body origin's translation step is u + R (l - Exp(w) l)."""

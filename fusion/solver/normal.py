@@ -82,35 +82,51 @@ DENSE_LIMIT = 600
 
 @dataclass(frozen=True)
 class PointBlocks:
-    """The sparsity of W grouped by point: the first reduced row of each (H, 3) block, and the blocks
-    of every point (``by_point[point_ptr[p]:point_ptr[p + 1]]``, in increasing row order). Fixed for
-    a window: its model computes it once and every linearisation reuses it."""
+    """The sparsity of W grouped by point: point p's (H, 3) blocks are ``point_ptr[p]:point_ptr[p + 1]``
+    (in increasing row order), block q against the reduced rows ``row[q]:row[q] + H``.
+    ``NormalEquations`` keeps W's blocks in this order, the order in which the elimination and the
+    back substitution read them: front to back (W's row-major order, read point by point, is a
+    gather: 25-30 % slower elimination at k = 40, docs/facts.md). ``indptr`` / ``indices`` / ``by_point``
+    give W's row-major (BSR) pattern. Fixed for a window: its model computes it once and every
+    linearisation reuses it."""
 
     H: int
     n_rows: int  # reduced unknowns
-    block_row: np.ndarray
-    by_point: np.ndarray
+    row: np.ndarray
     point_ptr: np.ndarray
+    indptr: np.ndarray  # BSR pattern of W: the blocks of H-row block i are indptr[i]:indptr[i + 1] ...
+    indices: np.ndarray  # ... against points indices[...]
+    by_point: np.ndarray  # the BSR position of each block, in point order
     coupled: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # blocks U couples too
 
     @classmethod
     def of(cls, W: sp.bsr_matrix, n_points: int, U: sp.spmatrix | None = None) -> "PointBlocks":
-        coupled = np.zeros((0, 2), np.int64)
-        h = W.blocksize[0]
-        if U is not None and sp.issparse(U):
-            upper = sp.triu(U).tocoo()
-            coupled = np.unique(np.column_stack([upper.row // h, upper.col // h]), axis=0)
-        return cls.of_pattern(h, W.shape[0], W.indptr, W.indices, n_points, coupled)
+        return cls.of_pattern(W.blocksize[0], W.shape[0], W.indptr, W.indices, n_points, U)
 
     @classmethod
     def of_pattern(cls, h: int, n_rows: int, indptr: np.ndarray, indices: np.ndarray, n_points: int,
-                   coupled: np.ndarray | None = None) -> "PointBlocks":
-        """From W's BSR pattern alone (``indptr``, ``indices``: the point of each (h, 3) block)."""
-        coupled = np.zeros((0, 2), np.int64) if coupled is None else coupled
-        block_row = h * np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+                   U: sp.spmatrix | None = None) -> "PointBlocks":
+        """From W's BSR pattern alone (``indptr``, ``indices``: the point of each (h, 3) block); the
+        blocks that a sparse U couples too, if given."""
+        coupled = np.zeros((0, 2), np.int64)
+        if U is not None and sp.issparse(U):
+            upper = sp.triu(U).tocoo()
+            coupled = np.unique(np.column_stack([upper.row // h, upper.col // h]), axis=0)
         by_point = np.argsort(indices, kind="stable")
+        row = (h * np.repeat(np.arange(len(indptr) - 1), np.diff(indptr)))[by_point]
         point_ptr = np.searchsorted(indices[by_point], np.arange(n_points + 1))
-        return cls(h, n_rows, block_row, by_point, point_ptr, coupled)
+        return cls(h, n_rows, row, point_ptr, np.asarray(indptr), np.asarray(indices), by_point, coupled)
+
+    def coupling(self, U: sp.spmatrix) -> "PointBlocks":
+        """The same W pattern, with the blocks that the sparse U couples."""
+        return PointBlocks.of_pattern(self.H, self.n_rows, self.indptr, self.indices, len(self.point_ptr) - 1, U)
+
+    @cached_property
+    def bsr_order(self) -> np.ndarray:
+        """The point-order position of each block in BSR order (the inverse of ``by_point``)."""
+        order = np.empty_like(self.by_point)
+        order[self.by_point] = np.arange(len(self.by_point))
+        return order
 
     @cached_property
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
@@ -118,7 +134,7 @@ class PointBlocks:
         or U couples, and the diagonal ones, as (n, 2) block indices, sorted; and, for every pair the
         elimination visits (in its order), the pair's slot. Computed once, for the sparse path."""
         n_blocks = self.n_rows // self.H
-        visited = _visited_pairs(self.block_row // self.H, self.by_point, self.point_ptr, n_blocks)
+        visited = _visited_pairs(self.row // self.H, self.point_ptr, n_blocks)
         keys = np.concatenate([visited, np.arange(n_blocks, dtype=np.int64) * (n_blocks + 1),
                                self.coupled[:, 0] * n_blocks + self.coupled[:, 1]])
         unique, inverse = np.unique(keys, return_inverse=True)
@@ -131,19 +147,31 @@ class PointBlocks:
 
 @dataclass(frozen=True)
 class NormalEquations:
-    """H = [[U, W], [W^T, V]] and g = (g_reduced, g_points)."""
+    """H = [[U, W], [W^T, V]] and g = (g_reduced, g_points); W as its (H, 3) blocks in the point
+    order of ``blocks`` (``W_blocks``), or as a scipy BSR matrix (``W``, built when asked for)."""
 
     U: np.ndarray | sp.spmatrix  # (nr, nr): dense up to DENSE_LIMIT reduced unknowns, else sparse
-    W: sp.bsr_matrix  # (nr, 3 np), blocks of (h, 3): h reduced rows against one point
+    W_blocks: np.ndarray  # (n_blocks, h, 3): h reduced rows against one point, in blocks' point order
     V: np.ndarray  # (np, 3, 3)
     g: Step
-    blocks: PointBlocks | None = None  # W's structure, if the caller has it already
+    blocks: PointBlocks
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.W, sp.bsr_matrix) or self.W.blocksize[1] != 3:
-            object.__setattr__(self, "W", sp.bsr_matrix(self.W, blocksize=(1, 3)))
-        if self.blocks is None:
-            object.__setattr__(self, "blocks", PointBlocks.of(self.W, self.V.shape[0]))
+    @classmethod
+    def from_bsr(cls, U: np.ndarray | sp.spmatrix, W: sp.spmatrix, V: np.ndarray, g: Step,
+                 blocks: PointBlocks | None = None) -> "NormalEquations":
+        """From W as a sparse matrix (any format; BSR with (h, 3) blocks is taken as it is)."""
+        if not isinstance(W, sp.bsr_matrix) or W.blocksize[1] != 3:
+            W = sp.bsr_matrix(W, blocksize=(1, 3))
+        if blocks is None:
+            blocks = PointBlocks.of(W, V.shape[0], U)
+        return cls(U, W.data[blocks.by_point], V, g, blocks)
+
+    @cached_property
+    def W(self) -> sp.bsr_matrix:
+        """W as a BSR matrix (nr, 3 np)."""
+        b = self.blocks
+        return sp.bsr_matrix((self.W_blocks[b.bsr_order], b.indices, b.indptr),
+                             shape=(b.n_rows, 3 * self.V.shape[0]))
 
     @property
     def sparse(self) -> bool:
@@ -168,7 +196,7 @@ class NormalEquations:
         pairs = b.pairs[0]
         if np.isin(wanted, pairs[:, 0] * n_blocks + pairs[:, 1]).all():
             return replace(self, U=U)
-        return replace(self, U=U, blocks=PointBlocks.of(self.W, self.V.shape[0], U))
+        return replace(self, U=U, blocks=b.coupling(U))
 
     def times(self, x: Step) -> Step:
         """H x for one step (tests, and Eq. 21)."""
@@ -178,12 +206,11 @@ class NormalEquations:
 
     def column(self, index: int) -> Step:
         """Column ``index`` of H, for a reduced unknown (H_21 of Eq. 19)."""
-        W = self.W
-        h = W.blocksize[0]
-        row_block, offset = divmod(index, h)
-        blocks = slice(W.indptr[row_block], W.indptr[row_block + 1])
+        b = self.blocks
+        row_block, offset = divmod(index, b.H)
+        blocks = slice(b.indptr[row_block], b.indptr[row_block + 1])
         points = np.zeros((self.V.shape[0], 3))
-        points[W.indices[blocks]] = W.data[blocks, offset, :]
+        points[b.indices[blocks]] = self.W_blocks[b.bsr_order[blocks], offset, :]
         if self.sparse:
             unit = np.zeros(self.U.shape[1])
             unit[index] = 1.0
@@ -204,15 +231,15 @@ class NormalEquations:
         b = self.blocks
         eliminate, back_substitute, _ = KERNELS[b.H]
         if self.sparse:
-            S_blocks, r, V_inv, ok = _eliminate_blocks(self.U, damping.reduced, self.W, b, self.V, damping.points,
-                                                       bc, bp)
+            S_blocks, r, V_inv, ok = _eliminate_blocks(self.U, damping.reduced, self.W_blocks, b, self.V,
+                                                       damping.points, bc, bp)
             if not ok:
                 raise SingularSystemError("a point block of the damped hessian is singular")
             xc = banded_cholesky_solve(b.band, S_blocks, r, frozen)
-            xp = back_substitute(self.W.data, b.block_row, b.by_point, b.point_ptr, V_inv, bp, xc)
+            xp = back_substitute(self.W_blocks, b.row, b.point_ptr, V_inv, bp, xc)
             return Step(xc, xp) if multi else Step(xc[:, 0], xp[:, :, 0])
-        S, r, V_inv, ok = eliminate(self.U, damping.reduced, self.W.data, b.block_row, b.by_point, b.point_ptr,
-                                    self.V, damping.points, bc, bp)
+        S, r, V_inv, ok = eliminate(self.U, damping.reduced, self.W_blocks, b.row, b.point_ptr, self.V,
+                                    damping.points, bc, bp)
         if not ok:
             raise SingularSystemError("a point block of the damped hessian is singular")
         xc = np.zeros_like(bc)
@@ -222,11 +249,11 @@ class NormalEquations:
             active = np.ones(len(S), bool)
             active[frozen] = False
             xc[active] = _cholesky_solve(S[np.ix_(active, active)], r[active])
-        xp = back_substitute(self.W.data, b.block_row, b.by_point, b.point_ptr, V_inv, bp, xc)
+        xp = back_substitute(self.W_blocks, b.row, b.point_ptr, V_inv, bp, xc)
         return Step(xc, xp) if multi else Step(xc[:, 0], xp[:, :, 0])
 
 
-def _eliminate_blocks(U: sp.spmatrix, d_red: np.ndarray, W: sp.bsr_matrix, b: PointBlocks, V: np.ndarray,
+def _eliminate_blocks(U: sp.spmatrix, d_red: np.ndarray, W_blocks: np.ndarray, b: PointBlocks, V: np.ndarray,
                       d_pts: np.ndarray, bc: np.ndarray, bp: np.ndarray):
     """The point elimination into the blocks of the reduced system's pattern (``PointBlocks.pairs``),
     each block starting from U's (and the damping on the diagonal)."""
@@ -239,7 +266,7 @@ def _eliminate_blocks(U: sp.spmatrix, d_red: np.ndarray, W: sp.bsr_matrix, b: Po
     start[slot, upper.row % H, upper.col % H] = upper.data
     diagonal = np.flatnonzero(pairs[:, 0] == pairs[:, 1])
     start[diagonal[:, None], np.arange(H), np.arange(H)] += d_red.reshape(-1, H)[pairs[diagonal, 0]]
-    return KERNELS[H][2](start, slots, W.data, b.block_row, b.by_point, b.point_ptr, V, d_pts, bc, bp)
+    return KERNELS[H][2](start, slots, W_blocks, b.row, b.point_ptr, V, d_pts, bc, bp)
 
 
 @dataclass(frozen=True)
@@ -345,14 +372,16 @@ def _inverse3(V, d, out) -> bool:
 
 # H is the block height: 6 for a pose of the compiled path, 1 for GTSAM's scalar rows on the generic
 # path. Each kernel is inlined into one entry point per H (below), so that H is a constant for the
-# compiler and the block loops unroll (~25 % faster than with H a runtime value).
+# compiler and the block loops unroll (~25 % faster than with H a runtime value). W's blocks come in
+# point order (``PointBlocks``): point p's are Wd[point_ptr[p]:point_ptr[p + 1]], block q against
+# the rows row[q]:row[q] + H.
 @numba.njit(cache=True, inline="always")
-def _point_rows(H, Wd, block_row, by_point, lo, n, Vi, bp, p, Y, r):
+def _point_rows(H, Wd, row, lo, n, Vi, bp, p, Y, r):
     """Point p's Y_a = W_a V_p^-1 for its n blocks (into Y), and r -= Y_a b_p."""
     k = r.shape[1]
     for q in range(n):
-        a = by_point[lo + q]
-        ra = block_row[a]
+        a = lo + q
+        ra = row[a]
         for i in range(H):
             w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
             y0 = w0 * Vi[0, 0] + w1 * Vi[1, 0] + w2 * Vi[2, 0]
@@ -364,7 +393,7 @@ def _point_rows(H, Wd, block_row, by_point, lo, n, Vi, bp, p, Y, r):
 
 
 @numba.njit(cache=True, inline="always")
-def _eliminate(H, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+def _eliminate(H, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp):
     npt = V.shape[0]
     S = U.copy()
     for i in range(S.shape[0]):
@@ -377,17 +406,17 @@ def _eliminate(H, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp
         if not _inverse3(V[p], d_pts[p], Vi):
             return S, r, V_inv, False
         lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
-        _point_rows(H, Wd, block_row, by_point, lo, n, Vi, bp, p, Y, r)
+        _point_rows(H, Wd, row, lo, n, Vi, bp, p, Y, r)
         for qa in range(n):  # blocks come in increasing row order: each pair once, above the diagonal
-            a = by_point[lo + qa]
-            ra = block_row[a]
+            a = lo + qa
+            ra = row[a]
             for i in range(H):
                 y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
                 for j in range(i, H):
                     S[ra + i, ra + j] -= y0 * Wd[a, j, 0] + y1 * Wd[a, j, 1] + y2 * Wd[a, j, 2]
             for qb in range(qa + 1, n):
-                b = by_point[lo + qb]
-                rb = block_row[b]
+                b = lo + qb
+                rb = row[b]
                 for i in range(H):
                     y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
                     for j in range(H):
@@ -396,7 +425,7 @@ def _eliminate(H, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp
 
 
 @numba.njit(cache=True, inline="always")
-def _back_substitute(H, Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
+def _back_substitute(H, Wd, row, point_ptr, V_inv, bp, xc):
     # one right-hand side at a time within a point, so that its t = b_p - sum_a W_a^T x_c[ra] stays
     # in registers: 1.9x / 1.5x / 1.1x faster at 1 / 2 / 4 right-hand sides than a (3, k) buffer,
     # the same sums in the same order (bit for bit)
@@ -406,9 +435,8 @@ def _back_substitute(H, Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
         lo, hi = point_ptr[p], point_ptr[p + 1]
         for c in range(k):
             t0, t1, t2 = bp[p, 0, c], bp[p, 1, c], bp[p, 2, c]
-            for q in range(lo, hi):
-                a = by_point[q]
-                ra = block_row[a]
+            for a in range(lo, hi):
+                ra = row[a]
                 for i in range(H):
                     x = xc[ra + i, c]
                     t0 -= Wd[a, i, 0] * x
@@ -420,7 +448,7 @@ def _back_substitute(H, Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
 
 
 @numba.njit(cache=True, inline="always")
-def _eliminate_blocks_kernel(H, S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
+def _eliminate_blocks_kernel(H, S, slots, Wd, row, point_ptr, V, d_pts, bc, bp):
     """As ``_eliminate``, into the pair blocks ``S[slots[t]]`` of the sparse pattern."""
     npt = V.shape[0]
     r = bc.copy()
@@ -432,9 +460,9 @@ def _eliminate_blocks_kernel(H, S, slots, Wd, block_row, by_point, point_ptr, V,
         if not _inverse3(V[p], d_pts[p], Vi):
             return S, r, V_inv, False
         lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
-        _point_rows(H, Wd, block_row, by_point, lo, n, Vi, bp, p, Y, r)
+        _point_rows(H, Wd, row, lo, n, Vi, bp, p, Y, r)
         for qa in range(n):
-            a = by_point[lo + qa]
+            a = lo + qa
             block = S[slots[t]]
             t += 1
             for i in range(H):
@@ -442,7 +470,7 @@ def _eliminate_blocks_kernel(H, S, slots, Wd, block_row, by_point, point_ptr, V,
                 for j in range(i, H):
                     block[i, j] -= y0 * Wd[a, j, 0] + y1 * Wd[a, j, 1] + y2 * Wd[a, j, 2]
             for qb in range(qa + 1, n):
-                b = by_point[lo + qb]
+                b = lo + qb
                 block = S[slots[t]]
                 t += 1
                 for i in range(H):
@@ -453,33 +481,33 @@ def _eliminate_blocks_kernel(H, S, slots, Wd, block_row, by_point, point_ptr, V,
 
 
 @numba.njit(cache=True)
-def _eliminate_1(U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
-    return _eliminate(1, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp)
+def _eliminate_1(U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp):
+    return _eliminate(1, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp)
 
 
 @numba.njit(cache=True)
-def _eliminate_6(U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
-    return _eliminate(6, U, d_red, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp)
+def _eliminate_6(U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp):
+    return _eliminate(6, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp)
 
 
 @numba.njit(cache=True)
-def _back_substitute_1(Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
-    return _back_substitute(1, Wd, block_row, by_point, point_ptr, V_inv, bp, xc)
+def _back_substitute_1(Wd, row, point_ptr, V_inv, bp, xc):
+    return _back_substitute(1, Wd, row, point_ptr, V_inv, bp, xc)
 
 
 @numba.njit(cache=True)
-def _back_substitute_6(Wd, block_row, by_point, point_ptr, V_inv, bp, xc):
-    return _back_substitute(6, Wd, block_row, by_point, point_ptr, V_inv, bp, xc)
+def _back_substitute_6(Wd, row, point_ptr, V_inv, bp, xc):
+    return _back_substitute(6, Wd, row, point_ptr, V_inv, bp, xc)
 
 
 @numba.njit(cache=True)
-def _eliminate_blocks_1(S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
-    return _eliminate_blocks_kernel(1, S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp)
+def _eliminate_blocks_1(S, slots, Wd, row, point_ptr, V, d_pts, bc, bp):
+    return _eliminate_blocks_kernel(1, S, slots, Wd, row, point_ptr, V, d_pts, bc, bp)
 
 
 @numba.njit(cache=True)
-def _eliminate_blocks_6(S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp):
-    return _eliminate_blocks_kernel(6, S, slots, Wd, block_row, by_point, point_ptr, V, d_pts, bc, bp)
+def _eliminate_blocks_6(S, slots, Wd, row, point_ptr, V, d_pts, bc, bp):
+    return _eliminate_blocks_kernel(6, S, slots, Wd, row, point_ptr, V, d_pts, bc, bp)
 
 
 KERNELS = {1: (_eliminate_1, _back_substitute_1, _eliminate_blocks_1),
@@ -487,7 +515,7 @@ KERNELS = {1: (_eliminate_1, _back_substitute_1, _eliminate_blocks_1),
 
 
 @numba.njit(cache=True)
-def _visited_pairs(block, by_point, point_ptr, n_blocks):
+def _visited_pairs(block, point_ptr, n_blocks):
     """block_a * n_blocks + block_b for every pair (qa <= qb) of a point's blocks, in the elimination's order."""
     total = 0
     for p in range(len(point_ptr) - 1):
@@ -499,6 +527,6 @@ def _visited_pairs(block, by_point, point_ptr, n_blocks):
         lo, hi = point_ptr[p], point_ptr[p + 1]
         for qa in range(lo, hi):
             for qb in range(qa, hi):
-                out[t] = block[by_point[qa]] * n_blocks + block[by_point[qb]]
+                out[t] = block[qa] * n_blocks + block[qb]
                 t += 1
     return out
