@@ -151,8 +151,9 @@ class ProjectionFactors:
 #   dq/dw = [q]x,  dq/du = -R^T,  dq/dP = R^T.
 
 @numba.njit(cache=True, inline="always")
-def _project(R, t, P, uv, sigma, fx, fy, skew, cx, cy, r, J):
-    """Residual r (2,) and, if J is not None-sized, J (2, 9) = [d/dw, d/du, d/dP]; returns in-front."""
+def _project(R, t, P, uv, sigma, fx, fy, skew, cx, cy, r, J, jacobian=True):
+    """Residual r (2,) and, if ``jacobian`` (a constant at each call: the branch compiles away),
+    J (2, 9) = [d/dw, d/du, d/dP]; returns in-front."""
     d0, d1, d2 = P[0] - t[0], P[1] - t[1], P[2] - t[2]
     qx = R[0, 0] * d0 + R[1, 0] * d1 + R[2, 0] * d2
     qy = R[0, 1] * d0 + R[1, 1] * d1 + R[2, 1] * d2
@@ -160,12 +161,15 @@ def _project(R, t, P, uv, sigma, fx, fy, skew, cx, cy, r, J):
     w = 1.0 / sigma
     if qz <= 0.0:  # GTSAM's cheirality: residual 2 fx, zero Jacobians
         r[0] = r[1] = 2.0 * fx * w
-        J[:, :] = 0.0
+        if jacobian:
+            J[:, :] = 0.0
         return False
     iz = 1.0 / qz
     x, y = qx * iz, qy * iz
     r[0] = (fx * x + skew * y + cx - uv[0]) * w
     r[1] = (fy * y + cy - uv[1]) * w
+    if not jacobian:
+        return True
     # rows of d(u, v)/dq, whitened
     a0, a1, a2 = fx * iz * w, skew * iz * w, -(fx * x + skew * y) * iz * w
     b1, b2 = fy * iz * w, -fy * y * iz * w
@@ -185,7 +189,7 @@ def _residuals(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy):
     E = np.empty((m, 2))
     J = np.empty((2, 9))
     for i in range(m):
-        _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, E[i], J)
+        _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, E[i], J, False)
     return E
 
 
