@@ -125,6 +125,31 @@ def test_local_ba_never_increases_e(drive):
     assert all(b <= a for a, b in zip(errors, errors[1:]))
 
 
+def test_a_map_window_model_equals_the_one_built_from_its_keys(drive):
+    """The SfM window hands the model each observation's camera and point rows (a gather); the model
+    that looks the factors' keys up instead has the same rows and the same normal equations."""
+    from fusion.errors import InvalidProblemError
+    from fusion.sequence.sfm import IncrementalSfM
+    from fusion.solver.models import ProjectionModel
+
+    m = drive.measurements
+    bounds = np.searchsorted(m.obs_keyframe, np.arange(m.n_keyframes + 1))
+    sfm = IncrementalSfM(drive.calibration)
+    for j in range(30):
+        sfm.add_keyframe(m.keyframe_time[j], m.obs_track[bounds[j]:bounds[j + 1]], m.obs_uv[bounds[j]:bounds[j + 1]])
+    window = sfm.window(np.arange(20, 30), np.arange(10, 30))
+    given = window.model
+    looked_up = ProjectionModel(given.factors, given.camera_keys, given.point_keys, given.fixed)
+    np.testing.assert_array_equal(given.obs_camera, looked_up.obs_camera)
+    np.testing.assert_array_equal(given.obs_point, looked_up.obs_point)
+    a, b = given.linearize(window.state), looked_up.linearize(window.state)
+    np.testing.assert_array_equal(a.U, b.U)
+    np.testing.assert_array_equal(a.W_blocks, b.W_blocks)
+    with pytest.raises(InvalidProblemError, match="one camera row and one point row per factor"):
+        ProjectionModel(given.factors, given.camera_keys, given.point_keys, given.fixed,
+                        rows=(given.obs_camera[:-1], given.obs_point))
+
+
 def test_observations_of_points_drawn_into_a_camera_become_outliers(drive):
     """drop_near_observations (before the global pass): the observations of a point nearer than
     min_depth to a camera become outliers, a point then seen once dies; every other observation stays."""

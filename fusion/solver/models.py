@@ -81,13 +81,21 @@ class ProjectionModel:
         camera_keys: np.ndarray,
         point_keys: np.ndarray,
         fixed: frozenset[int] = frozenset(),
+        rows: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
+        """``rows``: the row in ``camera_keys`` / ``point_keys`` of each factor's pose / point, if the
+        caller has them (a map window does), instead of looking the factors' keys up."""
         self.factors = factors
         self.fixed = frozenset(int(k) for k in fixed)
         self.camera_keys = np.asarray(camera_keys, np.uint64)
         self.point_keys = np.asarray(point_keys, np.uint64)
-        self.obs_camera = _lookup(self.camera_keys, factors.pose_keys)
-        self.obs_point = _lookup(self.point_keys, factors.point_keys)
+        if rows is None:
+            self.obs_camera = _lookup(self.camera_keys, factors.pose_keys)
+            self.obs_point = _lookup(self.point_keys, factors.point_keys)
+        else:
+            self.obs_camera, self.obs_point = (np.asarray(r, np.int64) for r in rows)
+            if self.obs_camera.shape != (len(factors),) or self.obs_point.shape != (len(factors),):
+                raise InvalidProblemError("rows must give one camera row and one point row per factor")
 
         # reduced unknowns: free cameras in sorted key order, 6 each; eliminated: free points
         fixed_arr = np.fromiter((int(k) for k in fixed), np.uint64, len(fixed))
