@@ -465,7 +465,7 @@ class FusionPipeline:
             return
         pull = np.zeros(3)
         try:
-            problem = self._problem(window, x_star, j, gps)
+            problem = self._problem(window, x_star, e_star, j, gps)
             result = self._strategy().refine(problem)
         except FusionError as exc:
             log.warning("keyframe %d: fusion failed: %s", j, exc)
@@ -486,7 +486,7 @@ class FusionPipeline:
         self.gate.record(keyframe_time, offset, pull)
         self._uncertainty(report, window.model, result.x, j)
 
-    def _problem(self, window, x_star, j: int, gps: np.ndarray) -> FusionProblem:
+    def _problem(self, window, x_star, e_star: float, j: int, gps: np.ndarray) -> FusionProblem:
         """The paper's problem: x1 the newest keyframe, at its GPS. With ``gps_keyframes="window"``
         (beyond the paper) its target is the GPS of the whole window carried to it by the SfM's own
         motion, g~_j = t_j(x*) + mean_i (g_i - t_i(x*)) over the window's keyframes whose fix the gate
@@ -498,7 +498,8 @@ class FusionPipeline:
                      if self.gps[i] is not None and i not in self._gated and i >= self._segment[0]]
             offsets = [g - x_star.t[row] for row, g in fixes] or [gps - x_star.t[window.row(j)]]
             gps = x_star.t[window.row(j)] + np.mean(offsets, axis=0)
-        return FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm)
+        return FusionProblem.from_model(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm,
+                                        e_star=e_star)
 
     def _strategy(self) -> Strategy:
         """The paper's strategy, or ("warm" damping) one whose lambda starts from the last accepted

@@ -37,14 +37,16 @@ def lm_iterations(
     lambda_init: float,
     lambda_factor: float,
     min_decrease: float = SLOW_CONVERGENCE,
+    e_start: float | None = None,
 ) -> Iterations:
     """The LM loop of Sec. 3.1 / 4.1 for a cost of (e, c); yields (record, x) after every iteration and
     returns (x, e(x), iterations, trace).
 
     ``c_of(x)`` gives c(x); ``cost(e, c)`` is inf where x is not admissible (IBA: e >= e_t);
     ``step(lin, lam, e, c)`` returns Delta from the normal equations of e at x. A step that
-    decreases the cost is accepted and lambda divided by ``lambda_factor``, else lambda is multiplied."""
-    e = model.error(state)
+    decreases the cost is accepted and lambda divided by ``lambda_factor``, else lambda is multiplied.
+    ``e_start``: e(state), if the caller has it (one pass over the residuals less)."""
+    e = model.error(state) if e_start is None else e_start
     c = c_of(state)
     err = cost(e, c)
     lam = lambda_init

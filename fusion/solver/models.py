@@ -59,6 +59,14 @@ def _lookup(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
     return pos if order is None else order[pos]
 
 
+def _as_slice(rows: np.ndarray) -> slice | np.ndarray:
+    """``rows`` as a slice if they are consecutive (a map window's free cameras and points are):
+    numpy then updates them in place, without a gather and a scatter."""
+    if len(rows) and np.array_equal(rows, np.arange(rows[0], rows[0] + len(rows))):
+        return slice(int(rows[0]), int(rows[0]) + len(rows))
+    return rows
+
+
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ProjectionState:
@@ -108,6 +116,7 @@ class ProjectionModel:
         self.cam_slot[self.free_cams] = np.arange(nc)
         self.pt_slot = np.full(len(self.point_keys), -1)
         self.pt_slot[self.free_pts] = np.arange(npt)
+        self._free_cam_rows, self._free_pt_rows = _as_slice(self.free_cams), _as_slice(self.free_pts)
         self.position_index = {int(self.camera_keys[c]): 6 * s + np.arange(3, 6) for s, c in enumerate(self.free_cams)}
         self._camera_row = {int(k): i for i, k in enumerate(self.camera_keys)}
 
@@ -182,12 +191,13 @@ class ProjectionModel:
 
     def retract(self, state: ProjectionState, step: Step) -> ProjectionState:
         d = step.reduced.reshape(-1, 6)
+        cams, pts = self._free_cam_rows, self._free_pt_rows
         R = state.R.copy()
         t = state.t.copy()
         points = state.points.copy()
-        R[self.free_cams] = state.R[self.free_cams] @ Rotation.from_rotvec(d[:, :3]).as_matrix()
-        t[self.free_cams] += d[:, 3:]
-        points[self.free_pts] += step.points
+        R[cams] = state.R[cams] @ Rotation.from_rotvec(d[:, :3]).as_matrix()
+        t[cams] += d[:, 3:]
+        points[pts] += step.points
         return ProjectionState(R, t, points)
 
 

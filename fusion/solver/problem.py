@@ -80,19 +80,20 @@ class FusionProblem:
     @classmethod
     def from_model(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
                    lever_arm: np.ndarray | None = None, gps_error: GaussMarkovGPS | None = None,
-                   gps_times: Mapping[int, float] | None = None) -> "FusionProblem":
+                   gps_times: Mapping[int, float] | None = None, e_star: float | None = None) -> "FusionProblem":
         """The same problem over arrays: a ``ProjectionModel`` (which holds the fixed keys) and x* as
         a ``ProjectionState``; no GTSAM object is built (``graph`` and ``x_star_values`` on demand).
-        This is how the sequence pipeline builds one problem per keyframe."""
+        This is how the sequence pipeline builds one problem per keyframe; ``e_star``: e(x*), if the
+        caller has it (the local BA that gave x* does)."""
         if len(model.factors) == 0:
             raise InvalidProblemError("no image factors: e(x) needs at least one")
         problem = cls.__new__(cls)
-        problem._setup(model, x_star, gps, model.fixed, lever_arm, gps_error, gps_times)
+        problem._setup(model, x_star, gps, model.fixed, lever_arm, gps_error, gps_times, e_star)
         return problem
 
     def _setup(self, model: ResidualModel, x_star: State, gps: Mapping[int, np.ndarray], fixed: frozenset[int],
                lever_arm: np.ndarray | None, gps_error: GaussMarkovGPS | None = None,
-               gps_times: Mapping[int, float] | None = None) -> None:
+               gps_times: Mapping[int, float] | None = None, e_star: float | None = None) -> None:
         if not gps:
             raise InvalidProblemError("no GPS position given")
         self.gps = {}
@@ -132,7 +133,7 @@ class FusionProblem:
                 self.gps_precision = gps_error.precision(np.array([float(gps_times[k]) for k in self.gps]))
             except ValueError as exc:
                 raise InvalidProblemError(str(exc)) from exc
-        self.e_star = model.error(x_star)
+        self.e_star = model.error(x_star) if e_star is None else float(e_star)
         if not np.isfinite(self.e_star):
             raise InvalidProblemError("e(x*) is not finite (NaN values?)")
         if self.e_star <= 0.0:
