@@ -105,16 +105,22 @@ def test_similarity_composition():
     np.testing.assert_allclose(b.after(a).apply(x), b.apply(a.apply(x)), atol=1e-12)
 
 
-def test_local_ba_never_increases_e(drive):
+def _sfm_window(drive):
+    """The SfM over the drive's first 30 keyframes, and its window over keyframes 20-29 (10-29 observing)."""
     from fusion.sequence.sfm import IncrementalSfM
-    from fusion.solver.lm import levenberg_marquardt
 
     m = drive.measurements
     bounds = np.searchsorted(m.obs_keyframe, np.arange(m.n_keyframes + 1))
     sfm = IncrementalSfM(drive.calibration)
     for j in range(30):
         sfm.add_keyframe(m.keyframe_time[j], m.obs_track[bounds[j]:bounds[j + 1]], m.obs_uv[bounds[j]:bounds[j + 1]])
-    window = sfm.window(np.arange(20, 30), np.arange(10, 30))
+    return sfm.window(np.arange(20, 30), np.arange(10, 30))
+
+
+def test_local_ba_never_increases_e(drive):
+    from fusion.solver.lm import levenberg_marquardt
+
+    window = _sfm_window(drive)
 
     def step(lin, lam, e, c):
         return lin.solve(lin.diagonal() * lam, -lin.g)
@@ -129,15 +135,9 @@ def test_a_map_window_model_equals_the_one_built_from_its_keys(drive):
     """The SfM window hands the model each observation's camera and point rows (a gather); the model
     that looks the factors' keys up instead has the same rows and the same normal equations."""
     from fusion.errors import InvalidProblemError
-    from fusion.sequence.sfm import IncrementalSfM
     from fusion.solver.models import ProjectionModel
 
-    m = drive.measurements
-    bounds = np.searchsorted(m.obs_keyframe, np.arange(m.n_keyframes + 1))
-    sfm = IncrementalSfM(drive.calibration)
-    for j in range(30):
-        sfm.add_keyframe(m.keyframe_time[j], m.obs_track[bounds[j]:bounds[j + 1]], m.obs_uv[bounds[j]:bounds[j + 1]])
-    window = sfm.window(np.arange(20, 30), np.arange(10, 30))
+    window = _sfm_window(drive)
     given = window.model
     looked_up = ProjectionModel(given.factors, given.camera_keys, given.point_keys, given.fixed)
     np.testing.assert_array_equal(given.obs_camera, looked_up.obs_camera)
