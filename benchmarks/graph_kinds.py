@@ -5,7 +5,7 @@
 The graphs are those of examples/ (each script's ``build()``): projection (compiled fast path),
 distortion, stereo, smart factors, BAL camera variables, an IMU graph of NavStates (GTSAM's generic
 linearisation). Each one is refined as built (dense reduced system, these graphs are small) and again
-with the sparse reduced system forced (``models.DENSE_LIMIT = 0``, the path a graph above
+with the sparse reduced system forced (every ``models.DENSE_LIMIT`` 0, the path a graph above
 DENSE_LIMIT reduced unknowns takes); the two must agree. Prints the median time of each strategy's
 refine, measured in the same run. The large-graph sparse case is ``benchmarks.large_graph``.
 """
@@ -59,7 +59,7 @@ def measure(kind: str, repeats: int) -> list[dict]:
     rows, finals = [], {}
     dense_limit = models.DENSE_LIMIT
     for sparse in (False, True):
-        models.DENSE_LIMIT = 0 if sparse else dense_limit
+        models.DENSE_LIMIT = dict.fromkeys(dense_limit, 0) if sparse else dense_limit
         try:
             problem = FusionProblem(graph, x_star, {key: gps}, fixed)
             linear = problem.model.linearize(problem.x_star)

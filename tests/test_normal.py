@@ -110,7 +110,7 @@ def test_the_banded_sparse_path_equals_the_dense_one(small_window, monkeypatch, 
         problem = FusionProblem(problem.graph, problem.x_star_values, problem.gps, problem.fixed, fast_path=False)
     x = problem.x_star
     dense_lin = problem.model.linearize(x)
-    monkeypatch.setattr(models, "DENSE_LIMIT", 0)
+    monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), 0))
     sparse_lin = problem.model.linearize(x)
     assert sparse_lin.sparse and not dense_lin.sparse
     damping = dense_lin.diagonal() * 1e-3
@@ -166,7 +166,7 @@ def test_the_iba_step_with_a_correlated_gps_equals_dense_solve(correlated, monke
     from fusion.solver.costs import SquaredGPSDistance
 
     problem = correlated
-    monkeypatch.setattr(models, "DENSE_LIMIT", 10**9 if path == "dense" else 0)
+    monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), 10**9 if path == "dense" else 0))
     lin = problem.model.linearize(problem.x_star)
     assert lin.sparse == (path == "banded")
     H = _dense_sparse(lin) if lin.sparse else dense(lin)
@@ -217,7 +217,7 @@ def test_plus_a_coupling_no_point_makes_grows_the_band(correlated, monkeypatch):
     import fusion.solver.models as models
 
     problem = correlated
-    monkeypatch.setattr(models, "DENSE_LIMIT", 0)
+    monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), 0))
     lin = problem.model.linearize(problem.x_star)
     first, last = problem.x1_index[:3], problem.x1_index[-3:]
     n = len(lin.g.reduced)

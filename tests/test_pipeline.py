@@ -326,13 +326,14 @@ def test_the_global_pass_solved_sparse_equals_dense(drive, monkeypatch):
 
     outcomes = []
     for limit in (10**9, 0):
-        monkeypatch.setattr(models, "DENSE_LIMIT", limit)
+        monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), limit))
         pipeline = FusionPipeline(drive.calibration, make_strategy("uba"), PipelineConfig(k=30, final="global"))
-        monkeypatch.setattr(models, "DENSE_LIMIT", 10**9)  # the windows of the sequence stay dense
+        # the windows of the sequence stay dense
+        monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), 10**9))
         sequence_only = pipeline.finish
         pipeline.finish = lambda: None
         run_sequence(pipeline, drive)
-        monkeypatch.setattr(models, "DENSE_LIMIT", limit)
+        monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), limit))
         sequence_only()
         outcomes.append((pipeline.final_pass, pipeline.positions()))
     (dense, p_dense), (sparse, p_sparse) = outcomes

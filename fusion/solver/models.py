@@ -182,7 +182,7 @@ class ProjectionModel:
         _, U_blocks, g_c, V, g_p, W_blocks = self.factors.normal_equations(
             state.R, state.t, state.points, self.obs_camera, self.obs_point, self.cam_slot, self.pt_slot,
             self._w_block, nc, npt, len(self._blocks.indices))
-        if 6 * nc > DENSE_LIMIT:  # a long sequence: U block-diagonal and sparse, the reduced system a band
+        if 6 * nc > DENSE_LIMIT[6]:  # a long sequence: U block-diagonal and sparse, the reduced system a band
             U = sp.bsr_matrix((U_blocks, np.arange(nc), np.arange(nc + 1)), shape=(6 * nc, 6 * nc))
         else:
             U = np.zeros((6 * nc, 6 * nc))
@@ -465,7 +465,7 @@ class GraphModel:
         n_rows = int(i.max()) + 1 if len(i) else 0
         R = np.array([self.rotation(values, k) for k in layout.poses]).reshape(-1, 3, 3)
         nr, npt = self.nr, len(self.point_keys)
-        dense = nr <= DENSE_LIMIT
+        dense = nr <= DENSE_LIMIT[layout.blocks.H]
         U, u_rows, u_cols, u_vals, W_data, V, g = _accumulate_normal_equations(
             i, j, triplets[2], n_rows, layout.our_col, layout.pose_of, layout.pose_base, R, nr, npt,
             layout.w_indptr, layout.w_indices, dense)

@@ -8,7 +8,7 @@ The unknowns are split as in Triggs et al. (the paper's [14], used in Sec. 4.1):
 ``solve`` eliminates the point blocks, factorises the reduced camera system once by Cholesky and
 back-substitutes any number of right-hand sides: IBA needs two (Eq. 17), EBA 1 + 3 per GPS key
 (Eq. 19). Nothing of the size of the whole window is ever dense. The reduced system is dense for a
-window (up to ``DENSE_LIMIT`` reduced unknowns); above, it is block-sparse and factorised as a band
+window (up to ``DENSE_LIMIT`` reduced unknowns, by block height); above, it is block-sparse and factorised as a band
 (reverse Cuthill-McKee ordering, LAPACK's banded Cholesky): a sequence's cameras only meet their
 neighbours, so a whole drive's system is a narrow band (``sparse_solver``).
 
@@ -75,9 +75,11 @@ class Step:
 
 
 # Reduced unknowns above which the reduced camera system is kept sparse (U too) and factorised as a
-# band (measured on the synthetic window, benchmarks/window_speed.py: dense and banded are even near
-# k = 100 keyframes; at k = 160 the band is several times faster).
-DENSE_LIMIT = 600
+# band, by W's block height H. Measured on the synthetic window (benchmarks/window_speed.py, one solve
+# with two right-hand sides, docs/facts.md): with 6 x 6 pose blocks the band is 5 % faster than dense
+# at 240 unknowns (k = 40), 11 % at 360, 24 % at 600, so it takes over above k = 50 (the paper's
+# k <= 40 windows stay dense); with the generic path's scalar rows (H = 1) it is 1.5x slower even at 600.
+DENSE_LIMIT = {6: 300, 1: 600}
 
 
 @dataclass(frozen=True)
@@ -150,7 +152,7 @@ class NormalEquations:
     """H = [[U, W], [W^T, V]] and g = (g_reduced, g_points); W as its (H, 3) blocks in the point
     order of ``blocks`` (``W_blocks``), or as a scipy BSR matrix (``W``, built when asked for)."""
 
-    U: np.ndarray | sp.spmatrix  # (nr, nr): dense up to DENSE_LIMIT reduced unknowns, else sparse
+    U: np.ndarray | sp.spmatrix  # (nr, nr): dense up to DENSE_LIMIT[H] reduced unknowns, else sparse
     W_blocks: np.ndarray  # (n_blocks, h, 3): h reduced rows against one point, in blocks' point order
     V: np.ndarray  # (np, 3, 3)
     g: Step
