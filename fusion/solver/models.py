@@ -262,11 +262,11 @@ class _GraphLayout:
 
 @numba.njit(cache=True)
 def _accumulate_normal_equations(i, j, s, n_rows, our_col, pose_of, pose_base, R, nr, npt, w_indptr, w_indices,
-                                 dense):
+                                 w_slot, dense):
     """H = 2 J^T J and g = 2 J^T E from GTSAM's triplets (row, column, value; the last column is b =
     -E), in one pass over the rows: each row charted (the translation columns of pose p: J_u[c] =
     sum_a J_v[a] R_p[c, a]) and its outer products added to U (dense, or as COO entries), to W's
-    blocks and to V. A row meets at most one point (``GraphModel`` eliminates points that share no
+    blocks (found in W's BSR pattern, stored at ``w_slot``: in point order) and to V. A row meets at most one point (``GraphModel`` eliminates points that share no
     factor)."""
     n_ours = nr + 3 * npt
     b_col = len(our_col) - 1
@@ -347,7 +347,7 @@ def _accumulate_normal_equations(i, j, s, n_rows, our_col, pose_of, pose_base, R
                     else:
                         hi = mid
                 for b in range(n_red, n):
-                    W[lo, ca % H, cols[b] - nr - 3 * point] += 2.0 * va * vals[b]
+                    W[w_slot[lo], ca % H, cols[b] - nr - 3 * point] += 2.0 * va * vals[b]
     return U, u_rows[:n_coo], u_cols[:n_coo], u_vals[:n_coo], W, V, g
 
 
@@ -466,15 +466,14 @@ class GraphModel:
         R = np.array([self.rotation(values, k) for k in layout.poses]).reshape(-1, 3, 3)
         nr, npt = self.nr, len(self.point_keys)
         dense = nr <= DENSE_LIMIT[layout.blocks.H]
-        U, u_rows, u_cols, u_vals, W_data, V, g = _accumulate_normal_equations(
+        U, u_rows, u_cols, u_vals, W_blocks, V, g = _accumulate_normal_equations(
             i, j, triplets[2], n_rows, layout.our_col, layout.pose_of, layout.pose_base, R, nr, npt,
-            layout.w_indptr, layout.w_indices, dense)
-        W = sp.bsr_matrix((W_data, layout.w_indices, layout.w_indptr), shape=(nr, 3 * npt))
+            layout.w_indptr, layout.w_indices, layout.blocks.bsr_order, dense)
         gs = Step(g[:nr], g[nr:].reshape(-1, 3))
         if not dense:  # a large graph: U stays sparse, the reduced system is banded
             U_sparse = sp.csr_matrix((u_vals, (u_rows, u_cols)), shape=(nr, nr))
-            return NormalEquations.from_bsr(U_sparse, W, V, gs, layout.blocks.coupling(U_sparse))
-        return NormalEquations.from_bsr(U, W, V, gs, layout.blocks)
+            return NormalEquations(U_sparse, W_blocks, V, gs, layout.blocks.coupling(U_sparse))
+        return NormalEquations(U, W_blocks, V, gs, layout.blocks)
 
     def retract(self, values: gtsam.Values, step: Step) -> gtsam.Values:
         delta = gtsam.VectorValues()
