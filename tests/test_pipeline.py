@@ -148,6 +148,9 @@ def test_a_map_window_model_equals_the_one_built_from_its_keys(drive):
     with pytest.raises(InvalidProblemError, match="one camera row and one point row per factor"):
         ProjectionModel(given.factors, given.camera_keys, given.point_keys, given.fixed,
                         rows=(given.obs_camera[:-1], given.obs_point))
+    with pytest.raises(InvalidProblemError, match="a point row is outside"):
+        ProjectionModel(given.factors, given.camera_keys, given.point_keys, given.fixed,
+                        rows=(given.obs_camera, given.obs_point + len(given.point_keys)))
 
 
 def test_observations_of_points_drawn_into_a_camera_become_outliers(drive):

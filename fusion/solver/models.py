@@ -104,6 +104,10 @@ class ProjectionModel:
             self.obs_camera, self.obs_point = (np.asarray(r, np.int64) for r in rows)
             if self.obs_camera.shape != (len(factors),) or self.obs_point.shape != (len(factors),):
                 raise InvalidProblemError("rows must give one camera row and one point row per factor")
+            for r, n, what in ((self.obs_camera, len(self.camera_keys), "camera"),
+                               (self.obs_point, len(self.point_keys), "point")):
+                if len(r) and (r.min() < 0 or r.max() >= n):  # the compiled kernels do not check bounds
+                    raise InvalidProblemError(f"a {what} row is outside 0..{n - 1}")
 
         # reduced unknowns: free cameras in sorted key order, 6 each; eliminated: free points
         fixed_arr = np.fromiter((int(k) for k in fixed), np.uint64, len(fixed))

@@ -139,7 +139,7 @@ class UBA(Strategy):
 
         x, e, iterations, trace = yield from lm_iterations(
             problem.model, problem.x_star, problem.c_of, cost, step,
-            self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease, problem.e_star)
+            self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease, e_start=problem.e_star)
         if not any(r.accepted for r in trace):
             return _unchanged(self.name, problem, e_t, "no step decreased e_U", iterations, trace, beta=gps.weight)
         if not e < e_t:
@@ -173,7 +173,7 @@ class IBA(Strategy):
 
         x, e, iterations, trace = yield from lm_iterations(
             problem.model, problem.x_star, problem.c_of, cost, step,
-            self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease, problem.e_star)
+            self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease, e_start=problem.e_star)
         if not any(r.accepted for r in trace):
             return _unchanged(self.name, problem, e_t, "no step decreased e_I within e < e_t", iterations, trace,
                               gamma=barrier.gamma)
