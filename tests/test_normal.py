@@ -234,3 +234,41 @@ def test_plus_a_coupling_no_point_makes_grows_the_band(correlated, monkeypatch):
     H[:n, :n] += M.toarray()
     expected = np.linalg.solve(H + np.diag(flat(damping)), -flat(lin.g))
     np.testing.assert_allclose(flat(x), expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
+
+
+def test_the_point_elimination_equals_the_dense_schur_complement():
+    """S = U + D - W (V + D_p)^-1 W^T and r = b_c - W (V + D_p)^-1 b_p (upper triangle, 1e-12), for
+    points on consecutive cameras (BLAS spans), with a gap or without observations (scalar loops),
+    and with a V_p that is invertible but not positive definite (the scalar fallback inside a span)."""
+    import scipy.sparse as sp
+
+    from fusion.solver.normal import _DGEMM, _DSYRK, KERNELS, NormalEquations
+
+    rng = np.random.default_rng(3)
+    n_cams, tracks = 7, [(0, 3), (0, 3), (2, 4), (2, 4), (2, 4), (5, 7), (1, 2), (0, 7)]
+    cams = [list(range(a, b)) for a, b in tracks] + [[0, 2, 3], [1, 4, 6], []]  # two gaps, one empty
+    W = np.zeros((6 * n_cams, 3 * len(cams)))
+    for p, seen in enumerate(cams):
+        for c in seen:
+            W[6 * c:6 * c + 6, 3 * p:3 * p + 3] = rng.standard_normal((6, 3))
+    V = np.array([(lambda a: a @ a.T + np.eye(3))(rng.standard_normal((3, 3))) for _ in cams])
+    V[3] = np.diag([2.0, 1.0, -0.5])  # invertible, indefinite: inside the span (2, 4)
+    J = rng.standard_normal((6 * n_cams + 5, 6 * n_cams))
+    U = J.T @ J
+    g = Step(rng.standard_normal(6 * n_cams), rng.standard_normal((len(cams), 3)))
+    lin = NormalEquations.from_bsr(U, sp.bsr_matrix(W, blocksize=(6, 3)), V, g)
+    span_ptr, span_points, others = lin.blocks.spans
+    assert len(span_ptr) - 1 == 5 and set(others) == {8, 9, 10}
+    d_red, d_pts = rng.uniform(0.1, 1, 6 * n_cams), rng.uniform(0.1, 1, (len(cams), 3))
+    bc, bp = rng.standard_normal((6 * n_cams, 2)), rng.standard_normal((len(cams), 3, 2))
+    b = lin.blocks
+    S, r, V_inv, ok = KERNELS[6][0](U, d_red, lin.W_blocks, b.row, b.point_ptr, V, d_pts, bc, bp,
+                                    span_ptr, span_points, others, _DSYRK, _DGEMM)
+    assert ok
+    V_damped_inv = np.linalg.inv(V + d_pts[:, :, None] * np.eye(3))
+    Vd = sp.block_diag(list(V_damped_inv)).toarray()
+    S_expected = U + np.diag(d_red) - W @ Vd @ W.T
+    upper = np.triu_indices(6 * n_cams)
+    np.testing.assert_allclose(S[upper], S_expected[upper], rtol=0, atol=1e-12 * np.abs(S_expected).max())
+    np.testing.assert_allclose(r, bc - W @ Vd @ bp.reshape(-1, 2), rtol=0, atol=1e-12 * np.abs(r).max())
+    np.testing.assert_allclose(V_inv, V_damped_inv, rtol=1e-12, atol=1e-15)

@@ -17,6 +17,7 @@ H = 2 J^T J and g = 2 J^T E as in the paper (Sec. 3), for e(x) = ||E(x)||^2.
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass, field, replace
 
 from functools import cached_property
@@ -25,6 +26,7 @@ import numba
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
+from numba.extending import get_cython_function_address
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from ..errors import SingularSystemError
@@ -129,6 +131,25 @@ class PointBlocks:
         order = np.empty_like(self.by_point)
         order[self.by_point] = np.arange(len(self.by_point))
         return order
+
+    @cached_property
+    def spans(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points whose blocks lie on consecutive rows (a track over consecutive keyframes: 98.5 %
+        of a k = 40 window's points), grouped by span (first row, number of blocks); the points of one
+        span update one dense diagonal block of S, a rank-3m update that BLAS's syrk makes for the
+        whole group at once (``_eliminate``). Returns (span_ptr, span_points, other_points): span s
+        is span_points[span_ptr[s]:span_ptr[s + 1]], in point order within it; the other points (a
+        gap in their track, or no block) are eliminated one by one."""
+        lo, hi = self.point_ptr[:-1], self.point_ptr[1:]
+        seen = np.flatnonzero(hi > lo)
+        first, count = self.row[lo[seen]], (hi - lo)[seen]
+        consecutive = self.row[hi[seen] - 1] - first == self.H * (count - 1)
+        points, first, count = seen[consecutive], first[consecutive], count[consecutive]
+        order = np.lexsort((count, first))  # stable: point order within a span
+        points, key = points[order], first[order] * (int(count.max(initial=0)) + 1) + count[order]
+        span_ptr = np.append(np.flatnonzero(np.diff(key, prepend=-1)), len(points)).astype(np.int64)
+        others = np.setdiff1d(np.arange(len(self.point_ptr) - 1), points)
+        return span_ptr, points, others
 
     @cached_property
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
@@ -241,7 +262,7 @@ class NormalEquations:
             xp = back_substitute(self.W_blocks, b.row, b.point_ptr, V_inv, bp, xc)
             return Step(xc, xp) if multi else Step(xc[:, 0], xp[:, :, 0])
         S, r, V_inv, ok = eliminate(self.U, damping.reduced, self.W_blocks, b.row, b.point_ptr, self.V,
-                                    damping.points, bc, bp)
+                                    damping.points, bc, bp, *b.spans, _DSYRK, _DGEMM)
         if not ok:
             raise SingularSystemError("a point block of the damped hessian is singular")
         xc = np.zeros_like(bc)
@@ -346,8 +367,20 @@ def _cholesky_solve(S: np.ndarray, r: np.ndarray) -> np.ndarray:
 # Compiled kernels: per point p with blocks a, b (rows ra, rb) of W,
 #   S = U + D - sum_p sum_{a,b} W_a V_p^-1 W_b^T,   r = b_c - sum_p sum_a W_a V_p^-1 b_p,
 #   x_p = V_p^-1 (b_p - sum_a W_a^T x_c[ra]).
-# One pass per point, its Y_a = W_a V_p^-1 kept in a small buffer; S's upper triangle only (LAPACK's
-# Cholesky reads no other). A scipy BSR formulation costs ~15 ms at k = 40 (docs/facts.md).
+# S's upper triangle only (LAPACK's Cholesky reads no other). A scipy BSR formulation costs ~15 ms
+# at k = 40 (docs/facts.md). The points of one span (``PointBlocks.spans``) go to BLAS together:
+# with V_p^-1 = L_p L_p^T (Cholesky) and Z_p = W_p L_p, their whole contribution to S is the
+# rank-3m update -Z Z^T of one diagonal block (syrk) and to r, -Z u with u_p = L_p^T b_p (gemm);
+# 2.3 against 4.0 ms for the scalar pair loops at k = 40 (docs/facts.md). The other points, and any
+# whose V_p^-1 is not numerically positive definite, take the scalar loops.
+
+# SciPy's Cython BLAS, handed to the kernels as arguments (a function pointer compiled in as a
+# constant would be one process's address in numba's on-disk cache).
+_DSYRK = ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 10)(
+    get_cython_function_address("scipy.linalg.cython_blas", "dsyrk"))
+_DGEMM = ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 13)(
+    get_cython_function_address("scipy.linalg.cython_blas", "dgemm"))
+
 
 @numba.njit(cache=True, inline="always")
 def _inverse3(V, d, out) -> bool:
@@ -370,6 +403,25 @@ def _inverse3(V, d, out) -> bool:
     out[2, 1] = (a01 * a20 - a00 * a21) / det
     out[2, 2] = (a00 * a11 - a01 * a10) / det
     return True
+
+
+@numba.njit(cache=True, inline="always")
+def _cholesky3(A):
+    """A = L L^T for a symmetric 3x3 A: (True, l00, l10, l20, l11, l21, l22), or False first if A is
+    not numerically positive definite."""
+    if not A[0, 0] > 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    l00 = np.sqrt(A[0, 0])
+    l10, l20 = A[1, 0] / l00, A[2, 0] / l00
+    d1 = A[1, 1] - l10 * l10
+    if not d1 > 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    l11 = np.sqrt(d1)
+    l21 = (A[2, 1] - l20 * l10) / l11
+    d2 = A[2, 2] - l20 * l20 - l21 * l21
+    if not d2 > 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return True, l00, l10, l20, l11, l21, np.sqrt(d2)
 
 
 # H is the block height: 6 for a pose of the compiled path, 1 for GTSAM's scalar rows on the generic
@@ -395,34 +447,91 @@ def _point_rows(H, Wd, row, lo, n, Vi, bp, p, Y, r):
 
 
 @numba.njit(cache=True, inline="always")
-def _eliminate(H, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp):
-    npt = V.shape[0]
+def _point_pairs(H, S, Wd, row, lo, n, Y):
+    """S -= Y_a W_b^T for the pairs a <= b of one point's n blocks (increasing rows: each pair once,
+    above the diagonal)."""
+    for qa in range(n):
+        a = lo + qa
+        ra = row[a]
+        for i in range(H):
+            y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
+            for j in range(i, H):
+                S[ra + i, ra + j] -= y0 * Wd[a, j, 0] + y1 * Wd[a, j, 1] + y2 * Wd[a, j, 2]
+        for qb in range(qa + 1, n):
+            b = lo + qb
+            rb = row[b]
+            for i in range(H):
+                y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
+                for j in range(H):
+                    S[ra + i, rb + j] -= y0 * Wd[b, j, 0] + y1 * Wd[b, j, 1] + y2 * Wd[b, j, 2]
+
+
+@numba.njit(cache=True, inline="always")
+def _eliminate(H, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span_points, others, syrk, gemm):
+    npt, k = V.shape[0], bc.shape[1]
     S = U.copy()
     for i in range(S.shape[0]):
         S[i, i] += d_red[i]
     r = bc.copy()
     V_inv = np.empty((npt, 3, 3))
     Y = np.empty((max(1, int(np.max(np.diff(point_ptr)))) if npt else 1, H, 3))  # Y_a of one point
-    for p in range(npt):
+    size = 1
+    for s in range(len(span_ptr) - 1):
+        p = span_points[span_ptr[s]]
+        size = max(size, (span_ptr[s + 1] - span_ptr[s]) * (point_ptr[p + 1] - point_ptr[p]))
+    Z = np.empty(3 * H * size)  # a span's Z (rows x 3m, column-major) and u (k x 3m)
+    u = np.empty(3 * k * size)
+    # BLAS's arguments, by reference: 'L', 'N', 'T'; rows, 3m, the leading dimensions of S and r; -1, 1
+    flags = np.array([ord("L"), ord("N"), ord("T")], np.uint8)
+    ints = np.array([0, 0, S.shape[0], k], np.int32)
+    coef = np.array([-1.0, 1.0])
+    for s in range(len(span_ptr) - 1):
+        p = span_points[span_ptr[s]]
+        n = point_ptr[p + 1] - point_ptr[p]
+        r0, rows = row[point_ptr[p]], H * n
+        m = 0
+        for t in range(span_ptr[s], span_ptr[s + 1]):
+            p = span_points[t]
+            Vi = V_inv[p]
+            if not _inverse3(V[p], d_pts[p], Vi):
+                return S, r, V_inv, False
+            lo = point_ptr[p]
+            ok, l00, l10, l20, l11, l21, l22 = _cholesky3(Vi)
+            if not ok:  # V_p^-1 not numerically positive definite: this point by the scalar loops
+                _point_rows(H, Wd, row, lo, n, Vi, bp, p, Y, r)
+                _point_pairs(H, S, Wd, row, lo, n, Y)
+                continue
+            z = 3 * m * rows
+            for q in range(n):
+                for i in range(H):
+                    w0, w1, w2 = Wd[lo + q, i, 0], Wd[lo + q, i, 1], Wd[lo + q, i, 2]
+                    x = z + q * H + i
+                    Z[x] = w0 * l00 + w1 * l10 + w2 * l20
+                    Z[x + rows] = w1 * l11 + w2 * l21
+                    Z[x + 2 * rows] = w2 * l22
+            for c in range(k):
+                b0, b1, b2 = bp[p, 0, c], bp[p, 1, c], bp[p, 2, c]
+                u[3 * m * k + c] = l00 * b0 + l10 * b1 + l20 * b2
+                u[(3 * m + 1) * k + c] = l11 * b1 + l21 * b2
+                u[(3 * m + 2) * k + c] = l22 * b2
+            m += 1
+        if m == 0:
+            continue
+        ints[0], ints[1] = rows, 3 * m
+        # S[r0:, r0:] (row-major upper = column-major lower) -= Z Z^T;  r[r0:] -= Z u  (as r^T -= u^T Z^T)
+        syrk(flags[0:].ctypes, flags[1:].ctypes, ints[0:].ctypes, ints[1:].ctypes, coef[0:].ctypes,
+             Z.ctypes, ints[0:].ctypes, coef[1:].ctypes, S[r0:, r0:].ctypes, ints[2:].ctypes)
+        gemm(flags[1:].ctypes, flags[2:].ctypes, ints[3:].ctypes, ints[0:].ctypes, ints[1:].ctypes,
+             coef[0:].ctypes, u.ctypes, ints[3:].ctypes, Z.ctypes, ints[0:].ctypes, coef[1:].ctypes,
+             r[r0:].ctypes, ints[3:].ctypes)
+    for t in range(len(others)):
+        p = others[t]
         Vi = V_inv[p]
         if not _inverse3(V[p], d_pts[p], Vi):
             return S, r, V_inv, False
         lo, n = point_ptr[p], point_ptr[p + 1] - point_ptr[p]
         _point_rows(H, Wd, row, lo, n, Vi, bp, p, Y, r)
-        for qa in range(n):  # blocks come in increasing row order: each pair once, above the diagonal
-            a = lo + qa
-            ra = row[a]
-            for i in range(H):
-                y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
-                for j in range(i, H):
-                    S[ra + i, ra + j] -= y0 * Wd[a, j, 0] + y1 * Wd[a, j, 1] + y2 * Wd[a, j, 2]
-            for qb in range(qa + 1, n):
-                b = lo + qb
-                rb = row[b]
-                for i in range(H):
-                    y0, y1, y2 = Y[qa, i, 0], Y[qa, i, 1], Y[qa, i, 2]
-                    for j in range(H):
-                        S[ra + i, rb + j] -= y0 * Wd[b, j, 0] + y1 * Wd[b, j, 1] + y2 * Wd[b, j, 2]
+        _point_pairs(H, S, Wd, row, lo, n, Y)
     return S, r, V_inv, True
 
 
@@ -483,13 +592,15 @@ def _eliminate_blocks_kernel(H, S, slots, Wd, row, point_ptr, V, d_pts, bc, bp):
 
 
 @numba.njit(cache=True)
-def _eliminate_1(U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp):
-    return _eliminate(1, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp)
+def _eliminate_1(U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span_points, others, syrk, gemm):
+    return _eliminate(1, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span_points, others,
+                      syrk, gemm)
 
 
 @numba.njit(cache=True)
-def _eliminate_6(U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp):
-    return _eliminate(6, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp)
+def _eliminate_6(U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span_points, others, syrk, gemm):
+    return _eliminate(6, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span_points, others,
+                      syrk, gemm)
 
 
 @numba.njit(cache=True)
