@@ -145,10 +145,13 @@ class PointBlocks:
         first, count = self.row[lo[seen]], (hi - lo)[seen]
         consecutive = self.row[hi[seen] - 1] - first == self.H * (count - 1)
         points, first, count = seen[consecutive], first[consecutive], count[consecutive]
-        order = np.lexsort((count, first))  # stable: point order within a span
-        points, key = points[order], first[order] * (int(count.max(initial=0)) + 1) + count[order]
+        key = first * (int(count.max(initial=0)) + 1) + count  # (first row, number of blocks)
+        order = np.argsort(key, kind="stable")  # stable: point order within a span
+        points, key = points[order], key[order]
         span_ptr = np.append(np.flatnonzero(np.diff(key, prepend=-1)), len(points)).astype(np.int64)
-        others = np.setdiff1d(np.arange(len(self.point_ptr) - 1), points)
+        rest = np.ones(len(self.point_ptr) - 1, bool)
+        rest[points] = False
+        others = np.flatnonzero(rest)
         return span_ptr, points, others
 
     @cached_property
