@@ -140,15 +140,15 @@ class _Smoother:
         single one). Returns the points keyframe k observes in the graph."""
         sfm = self.front.sfm
         o = sfm.obs[k]
+        tracks = self._tracks(k, first)
         seen = set()
         for i in np.flatnonzero((o.point >= 0) & o.inlier):
             p = int(o.point[i])
             if not sfm.alive[p] or not self._observable(p):
                 continue
             if p not in self.in_graph_points:
-                views = self._views(p, k, first)
-                if len(views) < 3 or triangulation_angle(sfm.points[p], sfm.t[views[0][0]],
-                                                         sfm.t[views[-1][0]]) < MIN_ANGLE_DEG:
+                views, angle = tracks[p]
+                if len(views) < 3 or angle < MIN_ANGLE_DEG:
                     continue  # ill-conditioned: kept out of the graph
                 values.insert(L(p), sfm.points[p])
                 # a weak anchor: a point that turns behind a camera (zero Jacobian) or loses its
@@ -163,14 +163,26 @@ class _Smoother:
             seen.add(p)
         return seen
 
-    def _views(self, p: int, k: int, first: int) -> list[tuple[int, int]]:
+    def _tracks(self, k: int, first: int) -> dict[int, tuple[list[tuple[int, int]], float]]:
+        """For every point keyframe k observes that is not in the graph yet: its inlier views
+        (keyframe, observation) from keyframe ``first`` on (within a track's span), in keyframe order,
+        and the triangulation angle between the first and the last of them. One sort over the span's
+        observations, not one search per point (which was a third of an iSAM2 run's time)."""
         sfm = self.front.sfm
-        out = []
-        for kk in range(max(first, k - sfm.config.max_track_span + 1), k + 1):
-            o = sfm.obs[kk]
-            hit = np.flatnonzero((o.point == p) & o.inlier)
-            out.extend((kk, int(i)) for i in hit)
-        return out
+        frames = range(max(first, k - sfm.config.max_track_span + 1), k + 1)
+        where = [np.flatnonzero((sfm.obs[kk].point >= 0) & sfm.obs[kk].inlier) for kk in frames]
+        frame = np.concatenate([np.full(len(w), kk) for kk, w in zip(frames, where)])
+        index = np.concatenate(where)
+        point = np.concatenate([sfm.obs[kk].point[w] for kk, w in zip(frames, where)])
+        order = np.argsort(point, kind="stable")  # stable: keyframe order, then observation order
+        frame, index, point = frame[order], index[order], point[order]
+        o = sfm.obs[k]
+        wanted = np.array([p for p in np.unique(o.point[(o.point >= 0) & o.inlier]).tolist()
+                           if p not in self.in_graph_points], np.int64)  # the points not in the graph yet
+        lo, hi = np.searchsorted(point, wanted), np.searchsorted(point, wanted, side="right")
+        angle = triangulation_angle(sfm.points[wanted], sfm.t[frame[lo]], sfm.t[frame[hi - 1]])
+        return {int(p): (list(zip(frame[a:b].tolist(), index[a:b].tolist())), float(angle[n]))
+                for n, (p, a, b) in enumerate(zip(wanted, lo, hi))}
 
     def _write_back(self, j: int, estimate_pose, estimate_point, exists) -> None:
         """The smoother's estimate of the recent keyframes and their points into the front end's map."""
@@ -179,11 +191,10 @@ class _Smoother:
             if exists(X(k)):
                 pose = estimate_pose(X(k))
                 sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
-        for k in range(max(0, j - 2), j + 1):
-            o = sfm.obs[k]
-            for p in np.unique(o.point[o.point >= 0]):
-                if int(p) in self.in_graph_points and exists(L(int(p))):
-                    sfm.set_point(p, estimate_point(L(int(p))))
+        recent = np.concatenate([sfm.obs[k].point for k in range(max(0, j - 2), j + 1)])
+        for p in np.unique(recent[recent >= 0]).tolist():
+            if p in self.in_graph_points and exists(L(p)):
+                sfm.set_point(p, estimate_point(L(p)))
 
     # --- what each smoother does ------------------------------------------------------------------
     def _first_keyframe(self, j: int) -> int:
