@@ -124,18 +124,24 @@ class ProjectionModel:
         self.position_index = {int(self.camera_keys[c]): 6 * s + np.arange(3, 6) for s, c in enumerate(self.free_cams)}
         self._camera_row = {int(k): i for i, k in enumerate(self.camera_keys)}
 
-        # blocks of W: one per (free camera, free point) pair; the pattern (BSR: sorted by camera then
-        # point) is the same for every linearisation of this window, the blocks are stored by point
+    @cached_property
+    def _pattern(self) -> tuple[PointBlocks, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """The blocks of W, one per (free camera, free point) pair: their pattern (BSR: sorted by
+        camera then point), the block of each factor (-1: none), and the entries of U's 6 x 6
+        diagonal blocks. The same for every linearisation of this window; built on the first one
+        (a model only evaluated, the SfM's window RMS, never pays for it)."""
+        nc, npt = len(self.free_cams), len(self.free_pts)
         c, p = self.cam_slot[self.obs_camera], self.pt_slot[self.obs_point]
         coupled = (c >= 0) & (p >= 0)
         pairs, block = np.unique(c[coupled].astype(np.int64) * npt + p[coupled], return_inverse=True)
         indices = pairs % max(npt, 1)
         indptr = np.searchsorted(pairs // max(npt, 1), np.arange(nc + 1))
-        self._blocks = PointBlocks.of_pattern(6, 6 * nc, indptr, indices, npt)
-        self._w_block = np.full(len(factors), -1)
-        self._w_block[coupled] = self._blocks.bsr_order[block]
-        block = np.arange(nc).repeat(36)  # the entries of U's 6 x 6 diagonal blocks, row-major
-        self._U_index = (6 * block + np.tile(np.arange(6).repeat(6), nc), 6 * block + np.tile(np.arange(6), 6 * nc))
+        blocks = PointBlocks.of_pattern(6, 6 * nc, indptr, indices, npt)
+        w_block = np.full(len(self.factors), -1)
+        w_block[coupled] = blocks.bsr_order[block]
+        block = np.arange(nc).repeat(36)  # row-major within a block
+        U_index = (6 * block + np.tile(np.arange(6).repeat(6), nc), 6 * block + np.tile(np.arange(6), 6 * nc))
+        return blocks, w_block, U_index
 
     # --- state ----------------------------------------------------------------------------------
     def state_from_values(self, values: gtsam.Values) -> ProjectionState:
@@ -183,15 +189,16 @@ class ProjectionModel:
 
     def linearize(self, state: ProjectionState) -> NormalEquations:
         nc, npt = len(self.free_cams), len(self.free_pts)
+        blocks, w_block, U_index = self._pattern
         _, U_blocks, g_c, V, g_p, W_blocks = self.factors.normal_equations(
             state.R, state.t, state.points, self.obs_camera, self.obs_point, self.cam_slot, self.pt_slot,
-            self._w_block, nc, npt, len(self._blocks.indices))
+            w_block, nc, npt, len(blocks.indices))
         if 6 * nc > DENSE_LIMIT[6]:  # a long sequence: U block-diagonal and sparse, the reduced system a band
             U = sp.bsr_matrix((U_blocks, np.arange(nc), np.arange(nc + 1)), shape=(6 * nc, 6 * nc))
         else:
             U = np.zeros((6 * nc, 6 * nc))
-            U[self._U_index] = U_blocks.ravel()  # a pose block only meets itself: U is block-diagonal
-        return NormalEquations(U=U, W_blocks=W_blocks, V=V, g=Step(g_c.ravel(), g_p), blocks=self._blocks)
+            U[U_index] = U_blocks.ravel()  # a pose block only meets itself: U is block-diagonal
+        return NormalEquations(U=U, W_blocks=W_blocks, V=V, g=Step(g_c.ravel(), g_p), blocks=blocks)
 
     def retract(self, state: ProjectionState, step: Step) -> ProjectionState:
         d = step.reduced.reshape(-1, 6)
