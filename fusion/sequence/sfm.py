@@ -236,25 +236,24 @@ class IncrementalSfM:
         observations in ``observers`` too (fixed poses) and in every other keyframe of ``free``."""
         free = np.asarray(free)
         observers = free if observers is None else np.asarray(observers)
+        # every observation of these keyframes at once (one gather per keyframe, then whole-array
+        # masks: a fifth of the Python time of a loop of masks per keyframe), in keyframe order
+        frames = np.union1d(free, observers)
+        obs = [self.obs[k] for k in frames]
+        frame = np.repeat(frames, [len(o.point) for o in obs])
+        point = np.concatenate([o.point for o in obs])
+        valid = np.concatenate([o.inlier for o in obs]) & (point >= 0)
         in_window = np.zeros(len(self.points), bool)  # a mask, not np.unique: ~1 ms less per window
-        for k in free:
-            o = self.obs[k]
-            in_window[o.point[(o.point >= 0) & o.inlier]] = True
+        in_window[point[valid & np.isin(frame, free)]] = True
         in_window &= self.alive
         pts = np.flatnonzero(in_window)
-        cam_idx, pt_idx, uv, seen = [], [], [], []
-        for k in np.union1d(free, observers):
-            o = self.obs[k]
-            sel = np.flatnonzero(o.inlier & (o.point >= 0))
-            sel = sel[in_window[o.point[sel]]]
-            cam_idx.append(np.full(len(sel), k))
-            pt_idx.append(o.point[sel])
-            uv.append(o.uv[sel])
-            if len(sel):
-                seen.append(k)
-        cam_idx, pt_idx, uv = np.concatenate(cam_idx), np.concatenate(pt_idx), np.concatenate(uv)
+        sel = np.flatnonzero(valid)
+        sel = sel[in_window[point[sel]]]
+        cam_idx, pt_idx = frame[sel], point[sel]
+        uv = np.concatenate([o.uv for o in obs])[sel]
         if not len(cam_idx):  # e.g. a pose predicted while turning in place, with nothing triangulated
             raise SfMFailure(f"keyframes {free[0]}-{free[-1]}: no reconstructed point in view, no BA possible")
+        seen = np.unique(cam_idx)
         fixed = np.setdiff1d(seen, free)
         cams = np.r_[free, fixed]
         cam_keys, pt_keys = _keys(X, cams), _keys(L, pts)
