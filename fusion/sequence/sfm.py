@@ -243,8 +243,10 @@ class IncrementalSfM:
         frame = np.repeat(frames, [len(o.point) for o in obs])
         point = np.concatenate([o.point for o in obs])
         valid = np.concatenate([o.inlier for o in obs]) & (point >= 0)
-        in_window = np.zeros(len(self.points), bool)  # a mask, not np.unique: ~1 ms less per window
-        in_window[point[valid & np.isin(frame, free)]] = True
+        is_free = np.zeros(len(self.R), bool)  # masks, not np.isin / np.unique (sorts)
+        is_free[free] = True
+        in_window = np.zeros(len(self.points), bool)
+        in_window[point[valid & is_free[frame]]] = True
         in_window &= self.alive
         pts = np.flatnonzero(in_window)
         sel = np.flatnonzero(valid)
@@ -253,8 +255,9 @@ class IncrementalSfM:
         uv = np.concatenate([o.uv for o in obs])[sel]
         if not len(cam_idx):  # e.g. a pose predicted while turning in place, with nothing triangulated
             raise SfMFailure(f"keyframes {free[0]}-{free[-1]}: no reconstructed point in view, no BA possible")
-        seen = np.unique(cam_idx)
-        fixed = np.setdiff1d(seen, free)
+        seen = np.zeros(len(self.R), bool)
+        seen[cam_idx] = True
+        fixed = np.flatnonzero(seen & ~is_free)  # the observers with a view of the window's points
         cams = np.r_[free, fixed]
         cam_keys, pt_keys = _keys(X, cams), _keys(L, pts)
         factors = ProjectionFactors(_keys(X, cam_idx), _keys(L, pt_idx), uv,
