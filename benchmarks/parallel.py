@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from .runner import RunSpec
+from .runner import FUSION_METHODS, RunSpec
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,19 @@ def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
     return summary
 
 
+# The order runs start in: the longest first (longest-processing-time scheduling), so that the last
+# runs to start are short ones and no core idles at the end while a long one finishes. Ranks by
+# method, from measured wall times: on the quick drive (286 keyframes) the fixed-lag smoother 39 s,
+# a fusion BA 11-12 s, iSAM2 10 s, the SfM alone 3 s; iSAM2 over the whole map grows faster than
+# the drive (the 4 km drive: iSAM2 first, then the fusion BAs, then the EKF, the SfM and the GPS).
+START_RANK = {"isam2-window": 0, "isam2": 1, **{m: 2 for m in FUSION_METHODS}}
+
+
+def longest_first(runs: Sequence["RunJob"]) -> list["RunJob"]:
+    """``runs`` in the order to start them (stable within a rank)."""
+    return sorted(runs, key=lambda r: START_RANK.get(r.spec.method, 3))  # 3: the EKF, the SfM, the GPS
+
+
 @dataclass(frozen=True)
 class RunJob:
     """A run of ``spec`` on the scenario in ``scenario_dir``, written to ``out_dir``."""
@@ -95,9 +108,9 @@ class RunJob:
 def run_jobs(runs: Sequence[RunJob], jobs: int, dask_scheduler: str | None,
              report: Callable[[str], None] = print, progress: Callable[[int], None] | None = None,
              label: Callable[[RunJob], str] = lambda r: r.spec.name) -> dict[Path, dict]:
-    """Every run not yet complete (no summary.json), in parallel; returns every run's summary by its
-    output directory. A finished run is never redone."""
-    todo = [r for r in runs if not r.summary_path.exists()]
+    """Every run not yet complete (no summary.json), in parallel, the longest first; returns every
+    run's summary by its output directory. A finished run is never redone."""
+    todo = longest_first([r for r in runs if not r.summary_path.exists()])
     done = {r.out_dir: json.loads(r.summary_path.read_text()) for r in runs if r not in todo}
     if done:
         report(f"{len(done)} run(s) already complete, {len(todo)} to go")
@@ -119,8 +132,8 @@ def run_after(prerequisites: Sequence[Task], runs: Sequence[RunJob], needs: Call
               progress: Callable[[int], None] | None = None,
               label: Callable[[RunJob], str] = lambda r: r.spec.name) -> dict[Path, dict]:
     """As ``run_jobs``, each run waiting for the prerequisite task labelled ``needs(run)`` (a world to
-    simulate) only, not for all of them."""
-    todo = [r for r in runs if not r.summary_path.exists()]
+    simulate) only, not for all of them; a world's runs start the longest first."""
+    todo = longest_first([r for r in runs if not r.summary_path.exists()])
     done = {r.out_dir: json.loads(r.summary_path.read_text()) for r in runs if r not in todo}
     if done:
         report(f"{len(done)} run(s) already complete, {len(todo)} to go")
