@@ -226,6 +226,17 @@ def test_an_interrupt_drops_the_queued_tasks_of_the_pool(tmp_path):
     assert 1 <= started <= 8, started  # those running and the pool's look-ahead (jobs + 1), never all 12
 
 
+def test_runs_start_the_longest_first_and_keep_their_order_within_a_rank(tmp_path):
+    """The fixed-lag smoother, then iSAM2, then the fusion BAs (in the given order), then the rest."""
+    from benchmarks.parallel import RunJob, longest_first
+    from benchmarks.runner import RunSpec
+
+    methods = ["gps", "sfm", "eba", "uba", "isam2", "ekf", "iba", "isam2-window"]
+    runs = [RunJob(RunSpec(m), tmp_path, tmp_path / m) for m in methods]
+    assert [r.spec.method for r in longest_first(runs)] == [
+        "isam2-window", "isam2", "eba", "uba", "iba", "gps", "sfm", "ekf"]
+
+
 def test_horizon_diagnostic_on_exact_shapes():
     """A path that is the truth up to a similarity keeps its shape (0 m at every horizon); aligned to
     a GPS that is the truth plus a constant offset, it inherits the offset (ratio 1); aligned to a

@@ -540,14 +540,32 @@ def _eliminate(H, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span
 
 @numba.njit(cache=True, inline="always")
 def _back_substitute(H, Wd, row, point_ptr, V_inv, bp, xc):
-    # one right-hand side at a time within a point, so that its t = b_p - sum_a W_a^T x_c[ra] stays
-    # in registers: 1.9x / 1.5x / 1.1x faster at 1 / 2 / 4 right-hand sides than a (3, k) buffer,
-    # the same sums in the same order (bit for bit)
+    # x_p = V_p^-1 t, t = b_p - sum_a W_a^T x_c[ra], with the right-hand sides two at a time: six
+    # independent sums in registers instead of three, so that the core is not left waiting on each
+    # multiply-add's latency. Every sum in the same order as one at a time (bit for bit): 1.4x faster
+    # at 2 and 4 right-hand sides at k = 40; four at a time is slower (docs/facts.md)
     npt, _, k = bp.shape
     xp = np.empty((npt, 3, k))
     for p in range(npt):
         lo, hi = point_ptr[p], point_ptr[p + 1]
-        for c in range(k):
+        for c in range(0, k - 1, 2):
+            t0, t1, t2 = bp[p, 0, c], bp[p, 1, c], bp[p, 2, c]
+            s0, s1, s2 = bp[p, 0, c + 1], bp[p, 1, c + 1], bp[p, 2, c + 1]
+            for a in range(lo, hi):
+                ra = row[a]
+                for i in range(H):
+                    x, y = xc[ra + i, c], xc[ra + i, c + 1]
+                    w0, w1, w2 = Wd[a, i, 0], Wd[a, i, 1], Wd[a, i, 2]
+                    t0 -= w0 * x
+                    t1 -= w1 * x
+                    t2 -= w2 * x
+                    s0 -= w0 * y
+                    s1 -= w1 * y
+                    s2 -= w2 * y
+            _times_inverse(V_inv, p, t0, t1, t2, xp, c)
+            _times_inverse(V_inv, p, s0, s1, s2, xp, c + 1)
+        if k % 2:
+            c = k - 1
             t0, t1, t2 = bp[p, 0, c], bp[p, 1, c], bp[p, 2, c]
             for a in range(lo, hi):
                 ra = row[a]
@@ -556,9 +574,15 @@ def _back_substitute(H, Wd, row, point_ptr, V_inv, bp, xc):
                     t0 -= Wd[a, i, 0] * x
                     t1 -= Wd[a, i, 1] * x
                     t2 -= Wd[a, i, 2] * x
-            for j in range(3):
-                xp[p, j, c] = V_inv[p, j, 0] * t0 + V_inv[p, j, 1] * t1 + V_inv[p, j, 2] * t2
+            _times_inverse(V_inv, p, t0, t1, t2, xp, c)
     return xp
+
+
+@numba.njit(cache=True, inline="always")
+def _times_inverse(V_inv, p, t0, t1, t2, xp, c):
+    """x_p = V_p^-1 t into right-hand side c."""
+    for j in range(3):
+        xp[p, j, c] = V_inv[p, j, 0] * t0 + V_inv[p, j, 1] * t1 + V_inv[p, j, 2] * t2
 
 
 @numba.njit(cache=True, inline="always")
