@@ -54,6 +54,33 @@ def test_ekf_without_gps_follows_the_sfm_motion(perfect):
     assert drift < 0.05 * length
 
 
+def test_the_smoothers_find_every_inlier_view_of_a_new_point(perfect):
+    """``_tracks`` (one sort over the span) gives each point not yet in the graph exactly the inlier
+    views a search keyframe by keyframe finds, in keyframe order, and their triangulation angle."""
+    from fusion.sequence.sfm import triangulation_angle
+
+    estimator = ISAM2Estimator(perfect.calibration, 0.1, PipelineConfig(k=20))
+    for kf in keyframes(perfect, gps_at_keyframes(perfect).xyz):
+        if kf.index == 40:
+            break
+        estimator.add_keyframe(kf)
+    sfm = estimator.front.sfm
+    checked = 0
+    for k in (25, 39):
+        estimator.in_graph_points = set(range(0, len(sfm.points), 2))  # every other point "in the graph"
+        tracks = estimator._tracks(k, first=0)
+        o = sfm.obs[k]
+        seen = set(o.point[(o.point >= 0) & o.inlier].tolist())
+        assert set(tracks) == seen - estimator.in_graph_points
+        for p, (views, angle) in tracks.items():
+            expected = [(kk, int(i)) for kk in range(max(0, k - sfm.config.max_track_span + 1), k + 1)
+                        for i in np.flatnonzero((sfm.obs[kk].point == p) & sfm.obs[kk].inlier)]
+            assert views == expected
+            assert angle == triangulation_angle(sfm.points[p], sfm.t[views[0][0]], sfm.t[views[-1][0]])
+            checked += len(views) >= 2
+    assert checked > 50
+
+
 def test_isam2_recovery_reads_the_point_gtsam_names():
     from baselines.isam2 import _named_points
 
