@@ -105,8 +105,8 @@ def test_similarity_composition():
     np.testing.assert_allclose(b.after(a).apply(x), b.apply(a.apply(x)), atol=1e-12)
 
 
-def _sfm_window(drive):
-    """The SfM over the drive's first 30 keyframes, and its window over keyframes 20-29 (10-29 observing)."""
+def _sfm(drive):
+    """The SfM over the drive's first 30 keyframes."""
     from fusion.sequence.sfm import IncrementalSfM
 
     m = drive.measurements
@@ -114,7 +114,12 @@ def _sfm_window(drive):
     sfm = IncrementalSfM(drive.calibration)
     for j in range(30):
         sfm.add_keyframe(m.keyframe_time[j], m.obs_track[bounds[j]:bounds[j + 1]], m.obs_uv[bounds[j]:bounds[j + 1]])
-    return sfm.window(np.arange(20, 30), np.arange(10, 30))
+    return sfm
+
+
+def _sfm_window(drive):
+    """The SfM's window over keyframes 20-29 (10-29 observing)."""
+    return _sfm(drive).window(np.arange(20, 30), np.arange(10, 30))
 
 
 def test_local_ba_never_increases_e(drive):
@@ -129,6 +134,27 @@ def test_local_ba_never_increases_e(drive):
                                          step, 10, 1e-3, 10.0, 0.0)
     errors = [window.model.error(window.state)] + [r.e for r in trace]
     assert all(b <= a for a, b in zip(errors, errors[1:]))
+
+
+def test_a_map_window_holds_exactly_the_inlier_views_of_its_points(drive):
+    """The window's points are the live inlier points of its free keyframes; its factors every inlier
+    view of them in the free and observing keyframes, keyframe by keyframe in observation order; its
+    fixed cameras the observers with such a view."""
+    from gtsam.symbol_shorthand import L, X
+
+    sfm = _sfm(drive)
+    free, observers = np.arange(20, 30), np.arange(10, 30)
+    window = sfm.window(free, observers)
+    points = sorted({int(p) for k in free for p, ok in zip(sfm.obs[k].point, sfm.obs[k].inlier)
+                     if p >= 0 and ok and sfm.alive[p]})
+    wanted = set(points)
+    views = [(k, p, uv) for k in observers for p, ok, uv in zip(sfm.obs[k].point, sfm.obs[k].inlier, sfm.obs[k].uv)
+             if ok and p in wanted]
+    np.testing.assert_array_equal(window.points, points)
+    np.testing.assert_array_equal(window.factors.pose_keys, [X(k) for k, _, _ in views])
+    np.testing.assert_array_equal(window.factors.point_keys, [L(p) for _, p, _ in views])
+    np.testing.assert_array_equal(window.factors.measured, [uv for _, _, uv in views])
+    np.testing.assert_array_equal(window.fixed, sorted({k for k, _, _ in views} - set(free.tolist())))
 
 
 def test_a_map_window_model_equals_the_one_built_from_its_keys(drive):
@@ -158,13 +184,7 @@ def test_observations_of_points_drawn_into_a_camera_become_outliers(drive):
     min_depth to a camera become outliers, a point then seen once dies; every other observation stays."""
     from gtsam.symbol_shorthand import L, X
 
-    from fusion.sequence.sfm import IncrementalSfM
-
-    m = drive.measurements
-    bounds = np.searchsorted(m.obs_keyframe, np.arange(m.n_keyframes + 1))
-    sfm = IncrementalSfM(drive.calibration)
-    for j in range(30):
-        sfm.add_keyframe(m.keyframe_time[j], m.obs_track[bounds[j]:bounds[j + 1]], m.obs_uv[bounds[j]:bounds[j + 1]])
+    sfm = _sfm(drive)
     free, camera = np.flatnonzero(sfm.posed[:30]), 29  # the whole map: every point seen twice at least
     plain = sfm.window(free, free)
     keys, n_obs = np.unique(plain.factors.point_keys, return_counts=True)
