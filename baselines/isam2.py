@@ -171,7 +171,7 @@ class _Smoother:
         sfm = self.front.sfm
         frames = range(max(first, k - sfm.config.max_track_span + 1), k + 1)
         where = [np.flatnonzero((sfm.obs[kk].point >= 0) & sfm.obs[kk].inlier) for kk in frames]
-        frame = np.concatenate([np.full(len(w), kk) for kk, w in zip(frames, where)])
+        frame = np.repeat(np.arange(frames.start, frames.stop), [len(w) for w in where])
         index = np.concatenate(where)
         point = np.concatenate([sfm.obs[kk].point[w] for kk, w in zip(frames, where)])
         order = np.argsort(point, kind="stable")  # stable: keyframe order, then observation order
