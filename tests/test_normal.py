@@ -272,3 +272,29 @@ def test_the_point_elimination_equals_the_dense_schur_complement():
     np.testing.assert_allclose(S[upper], S_expected[upper], rtol=0, atol=1e-12 * np.abs(S_expected).max())
     np.testing.assert_allclose(r, bc - W @ Vd @ bp.reshape(-1, 2), rtol=0, atol=1e-12 * np.abs(r).max())
     np.testing.assert_allclose(V_inv, V_damped_inv, rtol=1e-12, atol=1e-15)
+
+
+def test_the_blocks_of_a_window_s_observations_are_those_of_w_s_sparse_pattern():
+    """``PointBlocks.of_observations`` (two counting sorts) gives the blocks that ``of_pattern`` reads
+    off W's BSR pattern (one block per distinct (row block, point) pair, repeated pairs merged,
+    fixed cameras or points coupling nothing) and each observation's block, on random windows."""
+    import scipy.sparse as sp
+
+    from fusion.solver.normal import PointBlocks
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        n_cams, n_points, m = int(rng.integers(1, 8)), int(rng.integers(1, 30)), int(rng.integers(0, 80))
+        cam, point = rng.integers(-1, n_cams, m), rng.integers(-1, n_points, m)  # -1: fixed
+        coupled = (cam >= 0) & (point >= 0)
+        pattern = sp.coo_matrix((np.ones(coupled.sum()), (cam[coupled], point[coupled])),
+                                shape=(n_cams, n_points)).tocsr()  # duplicates summed: one entry
+        pattern.sort_indices()
+        expected = PointBlocks.of_pattern(6, 6 * n_cams, pattern.indptr, pattern.indices, n_points)
+        blocks, block = PointBlocks.of_observations(6, 6 * n_cams, cam, point, n_points)
+        for field in ("row", "point_ptr", "indptr", "indices", "by_point"):
+            np.testing.assert_array_equal(getattr(blocks, field), getattr(expected, field), err_msg=field)
+        assert np.all(block[~coupled] == -1)
+        q = block[coupled]  # observation i's block is its (camera, point) pair's
+        assert np.array_equal(expected.row[q] // 6, cam[coupled])
+        assert np.array_equal(expected.indices[expected.by_point[q]], point[coupled])

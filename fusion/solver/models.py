@@ -131,14 +131,8 @@ class ProjectionModel:
         diagonal blocks. The same for every linearisation of this window; built on the first one
         (a model only evaluated, the SfM's window RMS, never pays for it)."""
         nc, npt = len(self.free_cams), len(self.free_pts)
-        c, p = self.cam_slot[self.obs_camera], self.pt_slot[self.obs_point]
-        coupled = (c >= 0) & (p >= 0)
-        pairs, block = np.unique(c[coupled].astype(np.int64) * npt + p[coupled], return_inverse=True)
-        indices = pairs % max(npt, 1)
-        indptr = np.searchsorted(pairs // max(npt, 1), np.arange(nc + 1))
-        blocks = PointBlocks.of_pattern(6, 6 * nc, indptr, indices, npt)
-        w_block = np.full(len(self.factors), -1)
-        w_block[coupled] = blocks.bsr_order[block]
+        blocks, w_block = PointBlocks.of_observations(6, 6 * nc, self.cam_slot[self.obs_camera],
+                                                      self.pt_slot[self.obs_point], npt)
         block = np.arange(nc).repeat(36)  # row-major within a block
         U_index = (6 * block + np.tile(np.arange(6).repeat(6), nc), 6 * block + np.tile(np.arange(6), 6 * nc))
         return blocks, w_block, U_index

@@ -121,6 +121,18 @@ class PointBlocks:
         point_ptr = np.searchsorted(indices[by_point], np.arange(n_points + 1))
         return cls(h, n_rows, row, point_ptr, np.asarray(indptr), np.asarray(indices), by_point, coupled)
 
+    @classmethod
+    def of_observations(cls, h: int, n_rows: int, block_row: np.ndarray, point: np.ndarray,
+                        n_points: int) -> tuple["PointBlocks", np.ndarray]:
+        """From the observations themselves: observation i couples the reduced rows
+        ``h * block_row[i]`` with point ``point[i]`` (-1 in either: it couples nothing). Returns the
+        blocks (one per distinct pair) and the point-order block of each observation (-1: none). The
+        same as ``of_pattern`` on W's BSR pattern (sorted by row block, then point), by two counting
+        sorts instead of ``np.unique`` and a stable argsort (1.8 -> 0.6 ms a k = 40 window)."""
+        indptr, indices, by_point, row, point_ptr, block = _observation_blocks(
+            np.asarray(block_row, np.int64), np.asarray(point, np.int64), n_rows // h, n_points, h)
+        return cls(h, n_rows, row, point_ptr, indptr, indices, by_point), block
+
     def coupling(self, U: sp.spmatrix) -> "PointBlocks":
         """The same W pattern, with the blocks that the sparse U couples."""
         return PointBlocks.of_pattern(self.H, self.n_rows, self.indptr, self.indices, len(self.point_ptr) - 1, U)
@@ -652,6 +664,54 @@ def _eliminate_blocks_6(S, slots, Wd, row, point_ptr, V, d_pts, bc, bp):
 
 KERNELS = {1: (_eliminate_1, _back_substitute_1, _eliminate_blocks_1),
            6: (_eliminate_6, _back_substitute_6, _eliminate_blocks_6)}
+
+
+@numba.njit(cache=True)
+def _observation_blocks(block_row, point, n_row_blocks, n_points, h):
+    """``PointBlocks.of_observations``: the observations that couple a row block and a point, put in
+    (point, row block) order by two stable counting sorts; each run of equal pairs is one block."""
+    coupled = np.flatnonzero((block_row >= 0) & (point >= 0))
+    by_row = np.zeros(n_row_blocks + 1, np.int64)  # counting sort by row block ...
+    for i in coupled:
+        by_row[block_row[i] + 1] += 1
+    by_row = np.cumsum(by_row)
+    order = np.empty(len(coupled), np.int64)
+    for i in coupled:
+        order[by_row[block_row[i]]] = i
+        by_row[block_row[i]] += 1
+    by_pt = np.zeros(n_points + 1, np.int64)  # ... then, stable, by point
+    for i in coupled:
+        by_pt[point[i] + 1] += 1
+    by_pt = np.cumsum(by_pt)
+    sorted_obs = np.empty(len(coupled), np.int64)
+    for i in order:
+        sorted_obs[by_pt[point[i]]] = i
+        by_pt[point[i]] += 1
+    block = np.full(len(block_row), -1, np.int64)  # the point-order block of each observation
+    row = np.empty(len(coupled), np.int64)
+    point_ptr = np.zeros(n_points + 1, np.int64)
+    per_row = np.zeros(n_row_blocks + 1, np.int64)
+    n = 0
+    for t in range(len(sorted_obs)):
+        i = sorted_obs[t]
+        if t == 0 or point[i] != point[sorted_obs[t - 1]] or block_row[i] != block_row[sorted_obs[t - 1]]:
+            row[n] = h * block_row[i]
+            point_ptr[point[i] + 1] += 1
+            per_row[block_row[i] + 1] += 1
+            n += 1
+        block[i] = n - 1
+    point_ptr = np.cumsum(point_ptr)
+    indptr = np.cumsum(per_row)  # BSR: by row block, then point (the point order within each)
+    filled = indptr[:-1].copy()
+    indices = np.empty(n, np.int64)
+    by_point = np.empty(n, np.int64)
+    for p in range(n_points):
+        for q in range(point_ptr[p], point_ptr[p + 1]):
+            b = row[q] // h
+            indices[filled[b]] = p
+            by_point[q] = filled[b]
+            filled[b] += 1
+    return indptr, indices, by_point, row[:n].copy(), point_ptr, block
 
 
 @numba.njit(cache=True)
