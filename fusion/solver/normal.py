@@ -666,27 +666,27 @@ KERNELS = {1: (_eliminate_1, _back_substitute_1, _eliminate_blocks_1),
            6: (_eliminate_6, _back_substitute_6, _eliminate_blocks_6)}
 
 
+@numba.njit(cache=True, inline="always")
+def _stable_by(key, items, n_keys):
+    """``items`` in increasing ``key[item]`` (0 .. n_keys - 1), equal keys in their given order: a
+    counting sort."""
+    start = np.zeros(n_keys + 1, np.int64)
+    for i in items:
+        start[key[i] + 1] += 1
+    start = np.cumsum(start)
+    out = np.empty(len(items), np.int64)
+    for i in items:
+        out[start[key[i]]] = i
+        start[key[i]] += 1
+    return out
+
+
 @numba.njit(cache=True)
 def _observation_blocks(block_row, point, n_row_blocks, n_points, h):
-    """``PointBlocks.of_observations``: the observations that couple a row block and a point, put in
+    """``PointBlocks.of_observations``: the observations that couple a row block and a point, in
     (point, row block) order by two stable counting sorts; each run of equal pairs is one block."""
     coupled = np.flatnonzero((block_row >= 0) & (point >= 0))
-    by_row = np.zeros(n_row_blocks + 1, np.int64)  # counting sort by row block ...
-    for i in coupled:
-        by_row[block_row[i] + 1] += 1
-    by_row = np.cumsum(by_row)
-    order = np.empty(len(coupled), np.int64)
-    for i in coupled:
-        order[by_row[block_row[i]]] = i
-        by_row[block_row[i]] += 1
-    by_pt = np.zeros(n_points + 1, np.int64)  # ... then, stable, by point
-    for i in coupled:
-        by_pt[point[i] + 1] += 1
-    by_pt = np.cumsum(by_pt)
-    sorted_obs = np.empty(len(coupled), np.int64)
-    for i in order:
-        sorted_obs[by_pt[point[i]]] = i
-        by_pt[point[i]] += 1
+    sorted_obs = _stable_by(point, _stable_by(block_row, coupled, n_row_blocks), n_points)
     block = np.full(len(block_row), -1, np.int64)  # the point-order block of each observation
     row = np.empty(len(coupled), np.int64)
     point_ptr = np.zeros(n_points + 1, np.int64)
