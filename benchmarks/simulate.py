@@ -404,8 +404,13 @@ class Camera3D:
         self.s_frame = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))]
         self._vehicles = self._make_vehicles()
         self.n_static = len(scene.points)
+        strength = scene.strength
         if self._vehicles is not None:
-            self._vehicle_strength = rng.random(len(self._vehicles[3].reshape(-1, 3)))
+            strength = np.concatenate([strength, rng.random(len(self._vehicles[3].reshape(-1, 3)))])
+        # every point's rank by decreasing strength, ties by id: the detector's order within a cell
+        # is then one integer sort per image (a lexsort of the float strengths was a quarter of view)
+        self._strength_rank = np.empty(len(strength), np.int64)
+        self._strength_rank[np.argsort(-strength, kind="stable")] = np.arange(len(strength))
 
     def _make_vehicles(self):
         cfg = self.cfg.scene
@@ -443,13 +448,11 @@ class Camera3D:
         pts = self.scene.points[lo:hi]
         nrm = self.scene.normals[lo:hi]
         ids = np.arange(lo, hi)
-        strength = self.scene.strength[lo:hi]
         if self._vehicles is not None:
             vp = self.vehicle_points(self.trajectory.t[frame])
             pts = np.concatenate([pts, vp])
             nrm = np.concatenate([nrm, np.zeros_like(vp)])
             ids = np.concatenate([ids, self.n_static + np.arange(len(vp))])
-            strength = np.concatenate([strength, self._vehicle_strength])
         d = pts - self.C[frame]
         q = d @ self.R[frame]
         z = q[:, 2]
@@ -468,7 +471,7 @@ class Camera3D:
         idx = np.flatnonzero(ok)
         cw, ch = cam.width / kc.grid[0], cam.height / kc.grid[1]
         cell = (u[idx] // cw).astype(int) + kc.grid[0] * (v[idx] // ch).astype(int)
-        order = np.lexsort((-strength[idx], cell))
+        order = np.argsort(cell * len(self._strength_rank) + self._strength_rank[ids[idx]])  # unique keys
         cell_sorted = cell[order]
         first = np.searchsorted(cell_sorted, cell_sorted)  # start of each one's cell
         rank = np.arange(len(order)) - first

@@ -71,6 +71,35 @@ def test_noise_free_measurements_reproject_exactly():
     assert np.abs(uv - m.obs_uv).max() < 1e-9
 
 
+
+def test_the_detector_keeps_the_strongest_visible_points_of_each_image_cell():
+    """With every point detected (detection rate 1), a view holds, in each cell of the detector's
+    grid, exactly the per_cell strongest of the points visible there (in front, in the image, facing
+    the camera; ties by id)."""
+    from benchmarks.simulate import Camera3D, make_scene, route_trajectory
+
+    config = SimulationConfig.from_dict({**SHORT, "scene": {"vehicles": 0},
+                                         "keyframes": {"detection_rate": 1.0, "per_cell": 5}})
+    rng_motion, rng_scene, rng_camera = (np.random.default_rng(s) for s in np.random.SeedSequence(7).spawn(3))
+    trajectory = route_trajectory(config, rng_motion)
+    cam, kc = config.camera, config.keyframes
+    scene = make_scene(trajectory, config.scene, -cam.height_above_ground, rng_scene)
+    camera = Camera3D(trajectory, scene, config, rng_camera)
+    for frame in (0, len(trajectory) // 2, len(trajectory) - 1):
+        d = scene.points - trajectory.positions[frame]
+        q = d @ trajectory.camera_rotations[frame]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = cam.fx * q[:, 0] / q[:, 2] + cam.cx, cam.fy * q[:, 1] / q[:, 2] + cam.cy
+        visible = ((q[:, 2] > kc.min_depth) & (q[:, 2] < kc.max_depth) & (u >= 0) & (u < cam.width) & (v >= 0)
+                   & (v < cam.height) & (np.einsum("ij,ij->i", scene.normals, -d) >= 0))
+        visible[:np.searchsorted(scene.arclength, camera.s_frame[frame] - 80.0)] = False  # not a candidate
+        cell = (u // (cam.width / kc.grid[0])).astype(int) + kc.grid[0] * (v // (cam.height / kc.grid[1])).astype(int)
+        expected = [ids[np.lexsort((ids, -scene.strength[ids]))][:kc.per_cell]
+                    for ids in (np.flatnonzero(visible & (cell == c)) for c in np.unique(cell[visible]))]
+        view = camera.view(frame)
+        assert len(view.ids) > 10 * kc.per_cell
+        assert np.array_equal(view.ids, np.sort(np.concatenate(expected)))
+
 @pytest.mark.slow
 def test_default_scenario_gps_statistics():
     """The GPS model's defaults on the default 'paper' scenario: mean 4.3 +- 0.5, std 2.3 +- 0.5,
