@@ -71,7 +71,6 @@ def test_noise_free_measurements_reproject_exactly():
     assert np.abs(uv - m.obs_uv).max() < 1e-9
 
 
-
 def test_the_detector_keeps_the_strongest_visible_points_of_each_image_cell():
     """With every point detected (detection rate 1), a view holds, in each cell of the detector's
     grid, exactly the per_cell strongest of the points visible there (in front, in the image, facing
@@ -99,6 +98,7 @@ def test_the_detector_keeps_the_strongest_visible_points_of_each_image_cell():
         view = camera.view(frame)
         assert len(view.ids) > 10 * kc.per_cell
         assert np.array_equal(view.ids, np.sort(np.concatenate(expected)))
+
 
 @pytest.mark.slow
 def test_default_scenario_gps_statistics():
