@@ -206,33 +206,65 @@ def _jacobians(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy):
 @numba.njit(cache=True)
 def _normal_equations(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy,
                       cam_slot, pt_slot, w_block, n_cams, n_points, n_blocks):
+    # d/du = -d/dP (above), so an observation's products with the translation columns are those with
+    # the point's, negated: A = 2 J_P^T J_P serves U's translation block, V and W's lower half, and
+    # B = 2 J_w^T J_P U's off-diagonal block and W's upper half. Negation is exact in floating point,
+    # so this is the same numbers, bit for bit, as the products of the full 2 x 9 Jacobian, at half the
+    # multiplications. W is filled on each block's first observation (0.0 + x, the same bits as
+    # accumulating from zero) instead of zeroed beforehand: at k = 40 it is 4.5 MB.
     U = np.zeros((n_cams, 6, 6))
     gc = np.zeros((n_cams, 6))
     V = np.zeros((n_points, 3, 3))
     gp = np.zeros((n_points, 3))
-    W = np.zeros((n_blocks, 6, 3))
+    W = np.empty((n_blocks, 6, 3))
+    filled = np.zeros(n_blocks, np.bool_)
     r = np.empty(2)
     J = np.empty((2, 9))
+    A = np.empty((3, 3))
+    B = np.empty((3, 3))
+    g = np.empty(3)  # 2 J_P^T r
     e = 0.0
     for i in range(len(cam)):
         _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, r, J)
         e += r[0] * r[0] + r[1] * r[1]
         c, p = cam_slot[cam[i]], pt_slot[pt[i]]
+        for a in range(3):
+            g[a] = 2.0 * (J[0, 6 + a] * r[0] + J[1, 6 + a] * r[1])
+            for b in range(a, 3):
+                A[a, b] = A[b, a] = 2.0 * (J[0, 6 + a] * J[0, 6 + b] + J[1, 6 + a] * J[1, 6 + b])
         if c >= 0:  # U and V are symmetric: the upper triangle here, mirrored below (the same numbers)
-            for a in range(6):
+            for a in range(3):
+                for b in range(3):
+                    B[a, b] = 2.0 * (J[0, a] * J[0, 6 + b] + J[1, a] * J[1, 6 + b])
+            for a in range(3):
                 gc[c, a] += 2.0 * (J[0, a] * r[0] + J[1, a] * r[1])
-                for b in range(a, 6):
+                gc[c, 3 + a] -= g[a]
+                for b in range(a, 3):
                     U[c, a, b] += 2.0 * (J[0, a] * J[0, b] + J[1, a] * J[1, b])
+                    U[c, 3 + a, 3 + b] += A[a, b]
+                for b in range(3):
+                    U[c, a, 3 + b] -= B[a, b]
         if p >= 0:
             for a in range(3):
-                gp[p, a] += 2.0 * (J[0, 6 + a] * r[0] + J[1, 6 + a] * r[1])
+                gp[p, a] += g[a]
                 for b in range(a, 3):
-                    V[p, a, b] += 2.0 * (J[0, 6 + a] * J[0, 6 + b] + J[1, 6 + a] * J[1, 6 + b])
+                    V[p, a, b] += A[a, b]
         if c >= 0 and p >= 0:
             k = w_block[i]
-            for a in range(6):
-                for b in range(3):
-                    W[k, a, b] += 2.0 * (J[0, a] * J[0, 6 + b] + J[1, a] * J[1, 6 + b])
+            if filled[k]:
+                for a in range(3):
+                    for b in range(3):
+                        W[k, a, b] += B[a, b]
+                        W[k, 3 + a, b] -= A[a, b]
+            else:
+                filled[k] = True
+                for a in range(3):
+                    for b in range(3):
+                        W[k, a, b] = 0.0 + B[a, b]
+                        W[k, 3 + a, b] = 0.0 - A[a, b]
+    for k in range(n_blocks):  # a block no observation adds to (none in a model's own pattern)
+        if not filled[k]:
+            W[k] = 0.0
     for c in range(n_cams):
         for a in range(6):
             for b in range(a + 1, 6):

@@ -60,3 +60,44 @@ def test_from_graph_declines_other_factor_types(small_window):
     graph.add(gtsam.PriorFactorPoint3(int(small_window.point_keys[0]), np.zeros(3),
                                       gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
     assert ProjectionFactors.from_graph(graph) is None
+
+
+def test_normal_equations_are_the_blocks_of_two_j_transpose_j():
+    """One pass's U, V, W, g equal the products of linearize's Jacobians, with fixed cameras and points,
+    a point behind a camera, a (camera, point) pair observed twice and a W block no observation fills."""
+    rng = np.random.default_rng(5)
+    cal = Calibration(fx=400.0, fy=410.0, cx=300.0, cy=200.0, skew=0.5)
+    n_cams, n_pts, m = 4, 30, 90
+    R = np.array([gtsam.Rot3.Expmap(rng.normal(0, 0.1, 3)).matrix() for _ in range(n_cams)])
+    t = rng.normal(0, 0.5, (n_cams, 3))
+    points = rng.normal(0, 1, (n_pts, 3)) + [0.0, 0.0, 6.0]
+    points[0, 2] = -5.0  # behind every camera
+    cam, pt = rng.integers(0, n_cams, m), rng.integers(0, n_pts, m)
+    cam[1], pt[1] = cam[0], pt[0] = 1, 0
+    cam[2], pt[2] = cam[3], pt[3] = 2, 5  # observed twice
+    factors = ProjectionFactors(np.zeros(m, np.uint64), np.zeros(m, np.uint64),
+                                rng.uniform(0, 400, (m, 2)), rng.uniform(0.5, 2, m), cal)
+    cam_slot = np.array([-1, 0, 1, 2])  # camera 0 fixed
+    pt_slot = np.arange(n_pts) - 3  # points 0-2 fixed
+    pairs = sorted({(cam_slot[c], pt_slot[p]) for c, p in zip(cam, pt) if cam_slot[c] >= 0 and pt_slot[p] >= 0})
+    w_block = np.array([pairs.index((cam_slot[c], pt_slot[p])) if cam_slot[c] >= 0 and pt_slot[p] >= 0 else -1
+                        for c, p in zip(cam, pt)])
+    e, U, gc, V, gp, W = factors.normal_equations(R, t, points, cam, pt, cam_slot, pt_slot, w_block, 3, n_pts - 3,
+                                                  len(pairs) + 1)
+    E, Jc, Jp = factors.linearize(R, t, points, cam, pt)
+    assert np.all(Jc[pt == 0] == 0) and np.all(Jp[pt == 0] == 0)
+    U_ref, gc_ref = np.zeros((3, 6, 6)), np.zeros((3, 6))
+    V_ref, gp_ref, W_ref = np.zeros((n_pts - 3, 3, 3)), np.zeros((n_pts - 3, 3)), np.zeros((len(pairs) + 1, 6, 3))
+    for i, (c, p) in enumerate(zip(cam_slot[cam], pt_slot[pt])):
+        if c >= 0:
+            U_ref[c] += 2 * Jc[i].T @ Jc[i]
+            gc_ref[c] += 2 * Jc[i].T @ E[i]
+        if p >= 0:
+            V_ref[p] += 2 * Jp[i].T @ Jp[i]
+            gp_ref[p] += 2 * Jp[i].T @ E[i]
+        if c >= 0 and p >= 0:
+            W_ref[w_block[i]] += 2 * Jc[i].T @ Jp[i]
+    assert e == pytest.approx(float(np.sum(E**2)), rel=1e-12)
+    for got, ref in ((U, U_ref), (gc, gc_ref), (V, V_ref), (gp, gp_ref), (W, W_ref)):
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    assert np.all(W[-1] == 0.0)  # the block no observation adds to
