@@ -151,36 +151,46 @@ class ProjectionFactors:
 #   dq/dw = [q]x,  dq/du = -R^T,  dq/dP = R^T.
 
 @numba.njit(cache=True, inline="always")
-def _project(R, t, P, uv, sigma, fx, fy, skew, cx, cy, r, J, jacobian=True):
-    """Residual r (2,) and, if ``jacobian`` (a constant at each call: the branch compiles away),
-    J (2, 9) = [d/dw, d/du, d/dP]; returns in-front."""
+def _project_rows(R, t, P, uv, sigma, fx, fy, skew, cx, cy):
+    """(in front, r0, r1, w0, w1, p0, p1): the whitened residual and the rows of d/dw (w0, w1) and
+    d/dP (p0, p1) as 3-tuples, which the compiler keeps in registers; d/du = -d/dP."""
     d0, d1, d2 = P[0] - t[0], P[1] - t[1], P[2] - t[2]
     qx = R[0, 0] * d0 + R[1, 0] * d1 + R[2, 0] * d2
     qy = R[0, 1] * d0 + R[1, 1] * d1 + R[2, 1] * d2
     qz = R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2
     w = 1.0 / sigma
     if qz <= 0.0:  # GTSAM's cheirality: residual 2 fx, zero Jacobians
-        r[0] = r[1] = 2.0 * fx * w
-        if jacobian:
-            J[:, :] = 0.0
-        return False
+        zero = (0.0, 0.0, 0.0)
+        return False, 2.0 * fx * w, 2.0 * fx * w, zero, zero, zero, zero
     iz = 1.0 / qz
     x, y = qx * iz, qy * iz
-    r[0] = (fx * x + skew * y + cx - uv[0]) * w
-    r[1] = (fy * y + cy - uv[1]) * w
-    if not jacobian:
-        return True
+    r0 = (fx * x + skew * y + cx - uv[0]) * w
+    r1 = (fy * y + cy - uv[1]) * w
     # rows of d(u, v)/dq, whitened
     a0, a1, a2 = fx * iz * w, skew * iz * w, -(fx * x + skew * y) * iz * w
     b1, b2 = fy * iz * w, -fy * y * iz * w
-    J[0, 0], J[0, 1], J[0, 2] = a1 * qz - a2 * qy, a2 * qx - a0 * qz, a0 * qy - a1 * qx  # a [q]x
-    J[1, 0], J[1, 1], J[1, 2] = b1 * qz - b2 * qy, b2 * qx, -b1 * qx
-    for j in range(3):  # d/dP = D R^T, d/du = -D R^T
-        J[0, 6 + j] = R[j, 0] * a0 + R[j, 1] * a1 + R[j, 2] * a2
-        J[1, 6 + j] = R[j, 1] * b1 + R[j, 2] * b2
-        J[0, 3 + j] = -J[0, 6 + j]
-        J[1, 3 + j] = -J[1, 6 + j]
-    return True
+    w0 = (a1 * qz - a2 * qy, a2 * qx - a0 * qz, a0 * qy - a1 * qx)  # a [q]x
+    w1 = (b1 * qz - b2 * qy, b2 * qx, -b1 * qx)
+    p0 = (R[0, 0] * a0 + R[0, 1] * a1 + R[0, 2] * a2, R[1, 0] * a0 + R[1, 1] * a1 + R[1, 2] * a2,
+          R[2, 0] * a0 + R[2, 1] * a1 + R[2, 2] * a2)  # d/dP = D R^T
+    p1 = (R[0, 1] * b1 + R[0, 2] * b2, R[1, 1] * b1 + R[1, 2] * b2, R[2, 1] * b1 + R[2, 2] * b2)
+    return True, r0, r1, w0, w1, p0, p1
+
+
+@numba.njit(cache=True, inline="always")
+def _project(R, t, P, uv, sigma, fx, fy, skew, cx, cy, r, J, jacobian=True):
+    """Residual r (2,) and, if ``jacobian`` (a constant at each call: the branch compiles away),
+    J (2, 9) = [d/dw, d/du, d/dP]; returns in-front."""
+    front, r[0], r[1], w0, w1, p0, p1 = _project_rows(R, t, P, uv, sigma, fx, fy, skew, cx, cy)
+    if jacobian:
+        for j in range(3):
+            J[0, j], J[1, j] = w0[j], w1[j]
+            J[0, 6 + j], J[1, 6 + j] = p0[j], p1[j]
+            if front:  # d/du = -d/dP; behind the camera GTSAM's zeros, +0.0
+                J[0, 3 + j], J[1, 3 + j] = -p0[j], -p1[j]
+            else:
+                J[0, 3 + j] = J[1, 3 + j] = 0.0
+    return front
 
 
 @numba.njit(cache=True)
@@ -210,7 +220,8 @@ def _normal_equations(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, 
     # the point's, negated: A = 2 J_P^T J_P serves U's translation block, V and W's lower half, and
     # B = 2 J_w^T J_P U's off-diagonal block and W's upper half. Negation is exact in floating point,
     # so this is the same numbers, bit for bit, as the products of the full 2 x 9 Jacobian, at half the
-    # multiplications. W is filled on each block's first observation (0.0 + x, the same bits as
+    # multiplications, on the Jacobian rows as tuples (registers; 1.34 -> 1.25 ms at k = 40 against
+    # the rows in a (2, 9) array). W is filled on each block's first observation (0.0 + x, the same bits as
     # accumulating from zero) instead of zeroed beforehand: at k = 40 it is 4.5 MB.
     U = np.zeros((n_cams, 6, 6))
     gc = np.zeros((n_cams, 6))
@@ -218,29 +229,28 @@ def _normal_equations(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, 
     gp = np.zeros((n_points, 3))
     W = np.empty((n_blocks, 6, 3))
     filled = np.zeros(n_blocks, np.bool_)
-    r = np.empty(2)
-    J = np.empty((2, 9))
     A = np.empty((3, 3))
     B = np.empty((3, 3))
     g = np.empty(3)  # 2 J_P^T r
     e = 0.0
     for i in range(len(cam)):
-        _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, r, J)
-        e += r[0] * r[0] + r[1] * r[1]
+        _, r0, r1, w0, w1, p0, p1 = _project_rows(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i],
+                                                  fx, fy, skew, cx, cy)
+        e += r0 * r0 + r1 * r1
         c, p = cam_slot[cam[i]], pt_slot[pt[i]]
         for a in range(3):
-            g[a] = 2.0 * (J[0, 6 + a] * r[0] + J[1, 6 + a] * r[1])
+            g[a] = 2.0 * (p0[a] * r0 + p1[a] * r1)
             for b in range(a, 3):
-                A[a, b] = A[b, a] = 2.0 * (J[0, 6 + a] * J[0, 6 + b] + J[1, 6 + a] * J[1, 6 + b])
+                A[a, b] = A[b, a] = 2.0 * (p0[a] * p0[b] + p1[a] * p1[b])
         if c >= 0:  # U and V are symmetric: the upper triangle here, mirrored below (the same numbers)
             for a in range(3):
                 for b in range(3):
-                    B[a, b] = 2.0 * (J[0, a] * J[0, 6 + b] + J[1, a] * J[1, 6 + b])
+                    B[a, b] = 2.0 * (w0[a] * p0[b] + w1[a] * p1[b])
             for a in range(3):
-                gc[c, a] += 2.0 * (J[0, a] * r[0] + J[1, a] * r[1])
+                gc[c, a] += 2.0 * (w0[a] * r0 + w1[a] * r1)
                 gc[c, 3 + a] -= g[a]
                 for b in range(a, 3):
-                    U[c, a, b] += 2.0 * (J[0, a] * J[0, b] + J[1, a] * J[1, b])
+                    U[c, a, b] += 2.0 * (w0[a] * w0[b] + w1[a] * w1[b])
                     U[c, 3 + a, 3 + b] += A[a, b]
                 for b in range(3):
                     U[c, a, 3 + b] -= B[a, b]
