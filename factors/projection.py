@@ -219,10 +219,10 @@ def _normal_equations(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, 
     # d/du = -d/dP (above), so an observation's products with the translation columns are those with
     # the point's, negated: A = 2 J_P^T J_P serves U's translation block, V and W's lower half, and
     # B = 2 J_w^T J_P U's off-diagonal block and W's upper half. Negation is exact in floating point,
-    # so this is the same numbers, bit for bit, as the products of the full 2 x 9 Jacobian, at half the
-    # multiplications, on the Jacobian rows as tuples (registers; 1.34 -> 1.25 ms at k = 40 against
-    # the rows in a (2, 9) array). W is filled on each block's first observation (0.0 + x, the same bits as
-    # accumulating from zero) instead of zeroed beforehand: at k = 40 it is 4.5 MB.
+    # so this is the same numbers, bit for bit, as the products of the full 2 x 9 Jacobian, at half
+    # the multiplications; the Jacobian rows come as tuples (registers: 1.34 -> 1.25 ms at k = 40
+    # against a (2, 9) array). W is filled on each block's first observation (0.0 + x, the same bits
+    # as accumulating from zero) instead of zeroed beforehand: at k = 40 it is 4.5 MB.
     U = np.zeros((n_cams, 6, 6))
     gc = np.zeros((n_cams, 6))
     V = np.zeros((n_points, 3, 3))
