@@ -231,8 +231,15 @@ def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lamb
     for it in range(1, max_iterations + 1):
         if lin is None:  # derivative update
             lin = model.linearize(x)
+            eq19_rhs = None
+        # An E-iteration is tried only while alpha > 0 and right after a U-iteration (alpha_old ==
+        # alpha); otherwise only Delta_2^a is used, and it is solved for alone. (BLAS and the back
+        # substitution treat right-hand sides independently: the same Delta_2^a bit for bit.)
+        e_iteration = 0 < alpha and alpha_old == alpha
+        if e_iteration and not per_try and eq19_rhs is None:
             # right-hand sides of Eq. 19: (-g2, H21), one column of H per x1 coordinate
-            rhs = -lin.g if per_try else Step.stack([-lin.g] + [lin.column(i) for i in x1])
+            eq19_rhs = Step.stack([-lin.g] + [lin.column(i) for i in x1])
+        rhs = eq19_rhs if e_iteration and not per_try else -lin.g
         damping = lin.diagonal() * lam
         try:  # solve (H2 + lam diag(H2)) (Delta_2^a Delta_2^b) = (-g2 H21), x1 rows and columns removed
             solution = lin.solve(damping, rhs, frozen=x1)
@@ -241,23 +248,23 @@ def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lamb
             lam *= lambda_factor
             yield trace[-1], x
             continue
-        if per_try:
-            delta_a = solution
-
-            def delta_b_times(c_alpha: np.ndarray) -> Step:
-                along = Step.zeros_like(lin.g)
-                along.reduced[x1] = c_alpha
-                return lin.solve(damping, lin.times(along), frozen=x1)  # (H2 + lam D2)^-1 H21 c_alpha
-        else:
+        if e_iteration and not per_try:
             delta_a = solution.column(0)
             delta_b = Step(solution.reduced[:, 1:], solution.points[:, :, 1:])
+        else:
+            delta_a = solution
 
-            def delta_b_times(c_alpha: np.ndarray) -> Step:
+        def delta_b_times(c_alpha: np.ndarray) -> Step:  # Delta_2^b c_alpha
+            if not per_try:
                 return delta_b.combine(c_alpha)
+            along = Step.zeros_like(lin.g)
+            along.reduced[x1] = c_alpha
+            return lin.solve(damping, lin.times(along), frozen=x1)  # (H2 + lam D2)^-1 H21 c_alpha
+
         c = problem.c_of(x)
 
         # E-iteration: try to decrease alpha with bounded e
-        if 0 < alpha and alpha_old == alpha:
+        if e_iteration:
             alpha_try = 0.0
             for _ in range(tries):
                 c_alpha = constraint(c, alpha_try)
