@@ -12,6 +12,7 @@ Poses are camera-to-world ``(R, t)``: camera x right, y down, z forward; ``t`` i
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from dataclasses import dataclass
@@ -172,7 +173,7 @@ class IncrementalSfM:
     def final_map(self, points_kept: set[int] | None = None) -> SfMMap:
         """The map as it stands (alive points, or those of ``points_kept``; their inlier observations)."""
         tracks = np.array(sorted(self.track_point), np.int64)
-        points = np.array([self.track_point[int(t)] for t in tracks], np.int64)
+        points = self._points_of(tracks)
         alive = self.alive.copy()
         if points_kept is not None:
             alive &= np.isin(np.arange(len(alive)), np.fromiter(points_kept, int, len(points_kept)))
@@ -336,7 +337,7 @@ class IncrementalSfM:
     def _estimate_pose(self, j: int) -> None:
         cfg = self.config
         o = self.obs[j]
-        o.point[:] = [self.track_point.get(int(tr), -1) for tr in o.tracks]
+        o.point[:] = self._points_of(o.tracks)
         known = np.flatnonzero(o.point >= 0)
         known = known[self.alive[o.point[known]]]
         if len(known) < cfg.pnp_min_points:
@@ -386,7 +387,7 @@ class IncrementalSfM:
         """New points from tracks seen in keyframe j and earlier, not yet reconstructed."""
         cfg = self.config
         o = self.obs[j]
-        new = np.flatnonzero((o.point < 0) & np.array([int(tr) not in self.track_point for tr in o.tracks], bool))
+        new = np.flatnonzero((o.point < 0) & (self._points_of(o.tracks) < 0))
         if len(new) == 0:
             return 0
         tracks = o.tracks[new]
@@ -416,7 +417,7 @@ class IncrementalSfM:
         first_kf, first_idx = view_k[earliest[candidate]], view_p[earliest[candidate]]
         cur_idx = new[candidate]
         n_views = n_views[candidate]
-        uv_a = np.array([self.obs[k].uv[p] for k, p in zip(first_kf, first_idx)])
+        uv_a = self._uv_of(first_kf, first_idx)
         uv_b = o.uv[cur_idx]
         X_ = self._triangulate_pairs(first_kf, uv_a, j, uv_b)
         # checks: positive depth and reprojection in every view so far, and the triangulation angle:
@@ -431,7 +432,7 @@ class IncrementalSfM:
         check = good[row[view_n]]  # the earlier views of the points still good
         vn, vk, vp = row[view_n][check], view_k[check], view_p[check]
         if len(vn):
-            uv_v = np.array([self.obs[k].uv[p] for k, p in zip(vk, vp)])
+            uv_v = self._uv_of(vk, vp)
             e_v, z_v = self._reprojection(vk, X_[vn], uv_v)
             good[vn[~((z_v > 0) & (e_v < cfg.inlier_threshold))]] = False
         idx = np.flatnonzero(good)
@@ -442,12 +443,13 @@ class IncrementalSfM:
         self.alive = np.concatenate([self.alive, np.ones(len(idx), bool)])
         point_of = np.full(len(candidate), -1)
         point_of[idx] = base + np.arange(len(idx))
-        for n, i in enumerate(idx):
-            self.track_point[int(o.tracks[cur_idx[i]])] = base + n
+        self.track_point.update(zip(o.tracks[cur_idx[idx]].tolist(), range(base, base + len(idx))))
         o.point[cur_idx[idx]] = point_of[idx]
         accepted = point_of[row[view_n]] >= 0 if len(view_n) else np.zeros(0, bool)
-        for k, q, p in zip(view_k[accepted], view_p[accepted], point_of[row[view_n[accepted]]]):
-            self.obs[k].point[q] = p
+        view_k, view_p, view_point = view_k[accepted], view_p[accepted], point_of[row[view_n[accepted]]]
+        for k in np.unique(view_k):  # a handful of keyframes
+            sel = view_k == k
+            self.obs[k].point[view_p[sel]] = view_point[sel]
         return len(idx)
 
     def _triangulate_pairs(self, kf_a: np.ndarray, uv_a: np.ndarray, j: int, uv_b: np.ndarray) -> np.ndarray:
@@ -469,6 +471,18 @@ class IncrementalSfM:
         z = q[:, 2]
         proj = (q @ self.K.T)[:, :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None]
         return np.linalg.norm(proj - uv, axis=1), z
+
+    def _points_of(self, tracks: np.ndarray) -> np.ndarray:
+        """The point of each track (-1: none yet); the dict's lookups in C, not a Python loop."""
+        return np.fromiter(map(self.track_point.get, tracks.tolist(), itertools.repeat(-1)), np.int64, len(tracks))
+
+    def _uv_of(self, kf: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """uv of observation index[i] of keyframe kf[i]: gathered per keyframe (a handful)."""
+        uv = np.empty((len(kf), 2))
+        for k in np.unique(kf):
+            sel = kf == k
+            uv[sel] = self.obs[k].uv[index[sel]]
+        return uv
 
     # --- initialisation -------------------------------------------------------------------------
     def _try_initialise(self) -> list[int]:
@@ -513,9 +527,9 @@ class IncrementalSfM:
         base = len(self.points)
         self.points = np.concatenate([self.points, X_[good]])
         self.alive = np.concatenate([self.alive, np.ones(good.sum(), bool)])
-        for n, (tr, i_a, i_b) in enumerate(zip(common[inl][good], ia[inl][good], ib[inl][good])):
-            self.track_point[int(tr)] = base + n
-            o_a.point[i_a] = o_b.point[i_b] = base + n
+        new_points = base + np.arange(int(good.sum()))
+        self.track_point.update(zip(common[inl][good].tolist(), new_points.tolist()))
+        o_a.point[ia[inl][good]] = o_b.point[ib[inl][good]] = new_points
         # the keyframes in between, by P3P against these points, as any later keyframe
         for k in range(a + 1, j):
             self._estimate_pose(k)
@@ -524,7 +538,7 @@ class IncrementalSfM:
         # propagate point ids to every observation of the reconstructed tracks
         for k in range(a, j + 1):
             o = self.obs[k]
-            o.point[:] = [self.track_point.get(int(tr), -1) for tr in o.tracks]
+            o.point[:] = self._points_of(o.tracks)
         # BA of the initial keyframes: a and j fixed (gauge and scale), the others free
         inner = np.arange(a + 1, j)
         window_free = inner if len(inner) else np.array([j])
