@@ -220,6 +220,7 @@ def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lamb
     err = problem.e_star  # err = e(x)
     constraint = PositionConstraint(problem.c())  # c* = c(x)
     lin = None  # UpdateD = 1
+    eq19_rhs = None  # Eq. 19's right-hand sides at lin, built on its first E-iteration
     lam = lambda_init
     alpha = alpha_old = 1.0  # alpha_old alternates E- and U-iterations
     trace: list[IterationRecord] = []
@@ -236,10 +237,11 @@ def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lamb
         # alpha); otherwise only Delta_2^a is used, and it is solved for alone. (BLAS and the back
         # substitution treat right-hand sides independently: the same Delta_2^a bit for bit.)
         e_iteration = 0 < alpha and alpha_old == alpha
-        if e_iteration and not per_try and eq19_rhs is None:
+        eq19 = e_iteration and not per_try  # Delta_2^b from the same solve
+        if eq19 and eq19_rhs is None:
             # right-hand sides of Eq. 19: (-g2, H21), one column of H per x1 coordinate
             eq19_rhs = Step.stack([-lin.g] + [lin.column(i) for i in x1])
-        rhs = eq19_rhs if e_iteration and not per_try else -lin.g
+        rhs = eq19_rhs if eq19 else -lin.g
         damping = lin.diagonal() * lam
         try:  # solve (H2 + lam diag(H2)) (Delta_2^a Delta_2^b) = (-g2 H21), x1 rows and columns removed
             solution = lin.solve(damping, rhs, frozen=x1)
@@ -248,7 +250,7 @@ def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lamb
             lam *= lambda_factor
             yield trace[-1], x
             continue
-        if e_iteration and not per_try:
+        if eq19:
             delta_a = solution.column(0)
             delta_b = Step(solution.reduced[:, 1:], solution.points[:, :, 1:])
         else:
