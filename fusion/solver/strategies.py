@@ -199,7 +199,9 @@ class EBA(Strategy):
     """Fusion BA with equality constraint c_alpha(x) = 0 by the reduction method (Sec. 3.4, 4.2).
 
     Alternates E-iterations (decrease alpha with e < e_t, Eq. 12, 14, 18) and U-iterations
-    (decrease e at fixed alpha); Eq. 19 is solved once per damping for all tried alphas. No weight.
+    (decrease e at fixed alpha); Eq. 19 is solved once per damping for all tried alphas (an
+    iteration that tries no E-iteration, alpha = 0 or right after one, solves for Delta_2^a alone).
+    No weight.
     The final alpha measures the fusion: 0 = x1 on the GPS, 1 = GPS ignored."""
 
     # E-iteration tries: delta in {alpha, alpha/2, ..., alpha/2^(tries-1)}. The Sec. 4.2 listing makes
