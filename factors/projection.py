@@ -149,129 +149,187 @@ class ProjectionFactors:
 # Compiled kernels. One observation: q = R^T (P - t), (u, v) = K q / q_z, residual (u, v) - measured.
 # In the world-translation chart, q(R Exp(w), t + u) = Exp(-w) R^T (P - t - u), so
 #   dq/dw = [q]x,  dq/du = -R^T,  dq/dP = R^T.
+#
+# The normal equations take the observations in chunks of CHUNK: a scalar loop gathers each one's
+# inputs (``_observation``) into the columns of a local buffer, then the projection runs over the
+# chunk as a loop without branches that the compiler vectorises (4 observations per instruction);
+# only the sums into U, V, W and g stay one observation at a time, in the observations' order. Each
+# observation's arithmetic is unchanged: the same bits as one at a time (1.05 -> 0.86 ms at k = 40,
+# docs/facts.md). Gathering first is what lets the compiler vectorise (it cannot bound loads through
+# cam[i] from the caller's arrays; from a buffer allocated here it can). 64 observations: the buffers
+# stay in L1 (256 and more were slower). The residuals alone gain nothing from it (the gather costs
+# what the projection does): they take one observation at a time. Every kernel compiles with
+# error_model="numpy": no Python check of the divisions, which would be an exit from the loop.
+CHUNK = 64
+GATHERED = 15  # R (row-major), P - t, measured (u, v), sigma
+
 
 @numba.njit(cache=True, inline="always")
-def _project_rows(R, t, P, uv, sigma, fx, fy, skew, cx, cy):
-    """(in front, r0, r1, w0, w1, p0, p1): the whitened residual and the rows of d/dw (w0, w1) and
-    d/dP (p0, p1) as 3-tuples, which the compiler keeps in registers; d/du = -d/dP."""
-    d0, d1, d2 = P[0] - t[0], P[1] - t[1], P[2] - t[2]
-    qx = R[0, 0] * d0 + R[1, 0] * d1 + R[2, 0] * d2
-    qy = R[0, 1] * d0 + R[1, 1] * d1 + R[2, 1] * d2
-    qz = R[0, 2] * d0 + R[1, 2] * d1 + R[2, 2] * d2
+def _observation(R, t, points, cam, pt, measured, sigma, i):
+    """Observation i's inputs: (R as a row-major 9-tuple, P - t, measured u, v, sigma)."""
+    c, q = cam[i], pt[i]
+    rotation = (R[c, 0, 0], R[c, 0, 1], R[c, 0, 2], R[c, 1, 0], R[c, 1, 1], R[c, 1, 2], R[c, 2, 0], R[c, 2, 1], R[c, 2, 2])
+    d = (points[q, 0] - t[c, 0], points[q, 1] - t[c, 1], points[q, 2] - t[c, 2])
+    return rotation, d, measured[i, 0], measured[i, 1], sigma[i]
+
+
+@numba.njit(cache=True, inline="always")
+def _gather(R, t, points, cam, pt, measured, sigma, start, n, G):
+    """Observations start .. start + n - 1 into the columns of G (GATHERED, CHUNK)."""
+    for j in range(n):
+        rotation, d, u, v, s = _observation(R, t, points, cam, pt, measured, sigma, start + j)
+        for a in range(9):
+            G[a, j] = rotation[a]
+        for a in range(3):
+            G[9 + a, j] = d[a]
+        G[12, j], G[13, j], G[14, j] = u, v, s
+
+
+@numba.njit(cache=True, inline="always")
+def _gathered(G, j):
+    """Column j of G as ``_observation`` gives it."""
+    rotation = (G[0, j], G[1, j], G[2, j], G[3, j], G[4, j], G[5, j], G[6, j], G[7, j], G[8, j])
+    return rotation, (G[9, j], G[10, j], G[11, j]), G[12, j], G[13, j], G[14, j]
+
+
+@numba.njit(cache=True, inline="always")
+def _project_rows(observation, fx, fy, skew, cx, cy):
+    """(in front, r0, r1, w0, w1, p0, p1) of one observation: the whitened residual and the rows of
+    d/dw (w0, w1) and d/dP (p0, p1) as 3-tuples, which the compiler keeps in registers; d/du =
+    -d/dP. No branch (a select at the end), so that a loop of it vectorises."""
+    rotation, d, u, v, sigma = observation
+    R00, R01, R02, R10, R11, R12, R20, R21, R22 = rotation
+    d0, d1, d2 = d
+    qx = R00 * d0 + R10 * d1 + R20 * d2
+    qy = R01 * d0 + R11 * d1 + R21 * d2
+    qz = R02 * d0 + R12 * d1 + R22 * d2
     w = 1.0 / sigma
-    if qz <= 0.0:  # GTSAM's cheirality: residual 2 fx, zero Jacobians
-        zero = (0.0, 0.0, 0.0)
-        return False, 2.0 * fx * w, 2.0 * fx * w, zero, zero, zero, zero
     iz = 1.0 / qz
     x, y = qx * iz, qy * iz
-    r0 = (fx * x + skew * y + cx - uv[0]) * w
-    r1 = (fy * y + cy - uv[1]) * w
+    r0 = (fx * x + skew * y + cx - u) * w
+    r1 = (fy * y + cy - v) * w
     # rows of d(u, v)/dq, whitened
     a0, a1, a2 = fx * iz * w, skew * iz * w, -(fx * x + skew * y) * iz * w
     b1, b2 = fy * iz * w, -fy * y * iz * w
     w0 = (a1 * qz - a2 * qy, a2 * qx - a0 * qz, a0 * qy - a1 * qx)  # a [q]x
     w1 = (b1 * qz - b2 * qy, b2 * qx, -b1 * qx)
-    p0 = (R[0, 0] * a0 + R[0, 1] * a1 + R[0, 2] * a2, R[1, 0] * a0 + R[1, 1] * a1 + R[1, 2] * a2,
-          R[2, 0] * a0 + R[2, 1] * a1 + R[2, 2] * a2)  # d/dP = D R^T
-    p1 = (R[0, 1] * b1 + R[0, 2] * b2, R[1, 1] * b1 + R[1, 2] * b2, R[2, 1] * b1 + R[2, 2] * b2)
-    return True, r0, r1, w0, w1, p0, p1
+    p0 = (R00 * a0 + R01 * a1 + R02 * a2, R10 * a0 + R11 * a1 + R12 * a2, R20 * a0 + R21 * a1 + R22 * a2)  # D R^T
+    p1 = (R01 * b1 + R02 * b2, R11 * b1 + R12 * b2, R21 * b1 + R22 * b2)
+    front = qz > 0.0
+    if not front:  # GTSAM's cheirality: residual 2 fx, zero Jacobians
+        zero = (0.0, 0.0, 0.0)
+        r0 = r1 = 2.0 * fx * w
+        w0 = w1 = p0 = p1 = zero
+    return front, r0, r1, w0, w1, p0, p1
 
 
-@numba.njit(cache=True, inline="always")
-def _project(R, t, P, uv, sigma, fx, fy, skew, cx, cy, r, J, jacobian=True):
-    """Residual r (2,) and, if ``jacobian`` (a constant at each call: the branch compiles away),
-    J (2, 9) = [d/dw, d/du, d/dP]; returns in-front."""
-    front, r[0], r[1], w0, w1, p0, p1 = _project_rows(R, t, P, uv, sigma, fx, fy, skew, cx, cy)
-    if jacobian:
-        for j in range(3):
-            J[0, j], J[1, j] = w0[j], w1[j]
-            J[0, 6 + j], J[1, 6 + j] = p0[j], p1[j]
-            if front:  # d/du = -d/dP; behind the camera GTSAM's zeros, +0.0
-                J[0, 3 + j], J[1, 3 + j] = -p0[j], -p1[j]
-            else:
-                J[0, 3 + j] = J[1, 3 + j] = 0.0
-    return front
-
-
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _residuals(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy):
-    m = len(cam)
-    E = np.empty((m, 2))
-    J = np.empty((2, 9))
-    for i in range(m):
-        _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, E[i], J, False)
+    E = np.empty((len(cam), 2))
+    for i in range(len(cam)):
+        _, E[i, 0], E[i, 1], _, _, _, _ = _project_rows(_observation(R, t, points, cam, pt, measured, sigma, i),
+                                                        fx, fy, skew, cx, cy)
     return E
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _jacobians(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy):
     m = len(cam)
     E = np.empty((m, 2))
-    J = np.empty((m, 2, 9))
+    J = np.empty((m, 2, 9))  # [d/dw, d/du, d/dP]
     for i in range(m):
-        _project(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i], fx, fy, skew, cx, cy, E[i], J[i])
+        front, E[i, 0], E[i, 1], w0, w1, p0, p1 = _project_rows(
+            _observation(R, t, points, cam, pt, measured, sigma, i), fx, fy, skew, cx, cy)
+        for a in range(3):
+            J[i, 0, a], J[i, 1, a] = w0[a], w1[a]
+            J[i, 0, 6 + a], J[i, 1, 6 + a] = p0[a], p1[a]
+            if front:  # d/du = -d/dP; behind the camera GTSAM's zeros, +0.0
+                J[i, 0, 3 + a], J[i, 1, 3 + a] = -p0[a], -p1[a]
+            else:
+                J[i, 0, 3 + a] = J[i, 1, 3 + a] = 0.0
     return E, J[:, :, :6].copy(), J[:, :, 6:].copy()
 
 
-@numba.njit(cache=True)
+# The products of one observation that the normal equations sum (rows of the chunk's buffer C):
+# A = 2 J_P^T J_P (upper triangle), B = 2 J_w^T J_P, g = 2 J_P^T r, 2 J_w^T r, 2 J_w^T J_w (upper), e.
+_A, _B, _GP, _GW, _UW, _E = 0, 6, 15, 18, 21, 27
+PRODUCTS = 28
+_UPPER3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _normal_equations(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy,
                       cam_slot, pt_slot, w_block, n_cams, n_points, n_blocks):
     # d/du = -d/dP (above), so an observation's products with the translation columns are those with
     # the point's, negated: A = 2 J_P^T J_P serves U's translation block, V and W's lower half, and
     # B = 2 J_w^T J_P U's off-diagonal block and W's upper half. Negation is exact in floating point,
     # so this is the same numbers, bit for bit, as the products of the full 2 x 9 Jacobian, at half
-    # the multiplications; the Jacobian rows come as tuples (registers: 1.34 -> 1.25 ms at k = 40
-    # against a (2, 9) array). W is filled on each block's first observation (0.0 + x, the same bits
-    # as accumulating from zero) instead of zeroed beforehand: at k = 40 it is 4.5 MB.
+    # the multiplications. W is filled on each block's first observation (0.0 + x, the same bits as
+    # accumulating from zero) instead of zeroed beforehand: at k = 40 it is 4.5 MB.
     U = np.zeros((n_cams, 6, 6))
     gc = np.zeros((n_cams, 6))
     V = np.zeros((n_points, 3, 3))
     gp = np.zeros((n_points, 3))
     W = np.empty((n_blocks, 6, 3))
     filled = np.zeros(n_blocks, np.bool_)
-    A = np.empty((3, 3))
-    B = np.empty((3, 3))
-    g = np.empty(3)  # 2 J_P^T r
+    G = np.empty((GATHERED, CHUNK))
+    C = np.empty((PRODUCTS, CHUNK))
     e = 0.0
-    for i in range(len(cam)):
-        _, r0, r1, w0, w1, p0, p1 = _project_rows(R[cam[i]], t[cam[i]], points[pt[i]], measured[i], sigma[i],
-                                                  fx, fy, skew, cx, cy)
-        e += r0 * r0 + r1 * r1
-        c, p = cam_slot[cam[i]], pt_slot[pt[i]]
-        for a in range(3):
-            g[a] = 2.0 * (p0[a] * r0 + p1[a] * r1)
-            for b in range(a, 3):
-                A[a, b] = A[b, a] = 2.0 * (p0[a] * p0[b] + p1[a] * p1[b])
-        if c >= 0:  # U and V are symmetric: the upper triangle here, mirrored below (the same numbers)
+    m = len(cam)
+    for start in range(0, m, CHUNK):
+        n = min(CHUNK, m - start)
+        _gather(R, t, points, cam, pt, measured, sigma, start, n, G)
+        for j in range(n):  # vectorised: the products of each observation
+            _, r0, r1, w0, w1, p0, p1 = _project_rows(_gathered(G, j), fx, fy, skew, cx, cy)
+            C[_E, j] = r0 * r0 + r1 * r1
+            for x in range(6):
+                a, b = _UPPER3[x]
+                C[_A + x, j] = 2.0 * (p0[a] * p0[b] + p1[a] * p1[b])
+                C[_UW + x, j] = 2.0 * (w0[a] * w0[b] + w1[a] * w1[b])
             for a in range(3):
+                C[_GP + a, j] = 2.0 * (p0[a] * r0 + p1[a] * r1)
+                C[_GW + a, j] = 2.0 * (w0[a] * r0 + w1[a] * r1)
                 for b in range(3):
-                    B[a, b] = 2.0 * (w0[a] * p0[b] + w1[a] * p1[b])
-            for a in range(3):
-                gc[c, a] += 2.0 * (w0[a] * r0 + w1[a] * r1)
-                gc[c, 3 + a] -= g[a]
-                for b in range(a, 3):
-                    U[c, a, b] += 2.0 * (w0[a] * w0[b] + w1[a] * w1[b])
-                    U[c, 3 + a, 3 + b] += A[a, b]
-                for b in range(3):
-                    U[c, a, 3 + b] -= B[a, b]
-        if p >= 0:
-            for a in range(3):
-                gp[p, a] += g[a]
-                for b in range(a, 3):
-                    V[p, a, b] += A[a, b]
-        if c >= 0 and p >= 0:
-            k = w_block[i]
-            if filled[k]:
+                    C[_B + 3 * a + b, j] = 2.0 * (w0[a] * p0[b] + w1[a] * p1[b])
+        for j in range(n):  # the sums, in the observations' order
+            i = start + j
+            e += C[_E, j]
+            c, p = cam_slot[cam[i]], pt_slot[pt[i]]
+            if c >= 0:  # U and V are symmetric: the upper triangle here, mirrored below (the same numbers)
                 for a in range(3):
+                    gc[c, a] += C[_GW + a, j]
+                    gc[c, 3 + a] -= C[_GP + a, j]
                     for b in range(3):
-                        W[k, a, b] += B[a, b]
-                        W[k, 3 + a, b] -= A[a, b]
-            else:
+                        U[c, a, 3 + b] -= C[_B + 3 * a + b, j]
+                for x in range(6):
+                    a, b = _UPPER3[x]
+                    U[c, a, b] += C[_UW + x, j]
+                    U[c, 3 + a, 3 + b] += C[_A + x, j]
+            if p >= 0:
+                for a in range(3):
+                    gp[p, a] += C[_GP + a, j]
+                for x in range(6):
+                    a, b = _UPPER3[x]
+                    V[p, a, b] += C[_A + x, j]
+            if c >= 0 and p >= 0:
+                k = w_block[i]
+                first = not filled[k]
                 filled[k] = True
+                for x in range(6):
+                    a, b = _UPPER3[x]
+                    if first:
+                        W[k, 3 + a, b] = 0.0 - C[_A + x, j]
+                        W[k, 3 + b, a] = 0.0 - C[_A + x, j]
+                    else:
+                        W[k, 3 + a, b] -= C[_A + x, j]
+                        if a != b:
+                            W[k, 3 + b, a] -= C[_A + x, j]
                 for a in range(3):
                     for b in range(3):
-                        W[k, a, b] = 0.0 + B[a, b]
-                        W[k, 3 + a, b] = 0.0 - A[a, b]
+                        if first:
+                            W[k, a, b] = 0.0 + C[_B + 3 * a + b, j]
+                        else:
+                            W[k, a, b] += C[_B + 3 * a + b, j]
     for k in range(n_blocks):  # a block no observation adds to (none in a model's own pattern)
         if not filled[k]:
             W[k] = 0.0
