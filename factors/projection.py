@@ -151,15 +151,15 @@ class ProjectionFactors:
 #   dq/dw = [q]x,  dq/du = -R^T,  dq/dP = R^T.
 #
 # The normal equations take the observations in chunks of CHUNK: a scalar loop gathers each one's
-# inputs (``_observation``) into the columns of a local buffer, then the projection runs over the
-# chunk as a loop without branches that the compiler vectorises (4 observations per instruction);
-# only the sums into U, V, W and g stay one observation at a time, in the observations' order. Each
-# observation's arithmetic is unchanged: the same bits as one at a time (1.05 -> 0.86 ms at k = 40,
-# docs/facts.md). Gathering first is what lets the compiler vectorise (it cannot bound loads through
-# cam[i] from the caller's arrays; from a buffer allocated here it can). 64 observations: the buffers
-# stay in L1 (256 and more were slower). The residuals alone gain nothing from it (the gather costs
-# what the projection does): they take one observation at a time. Every kernel compiles with
-# error_model="numpy": no Python check of the divisions, which would be an exit from the loop.
+# inputs (``_observation``) into the columns of a local buffer, then the projection and the products
+# run over the chunk as one loop that the compiler vectorises (4 observations per instruction); only
+# the sums into U, V, W and g stay one observation at a time, in the observations' order. Each
+# observation's arithmetic is unchanged: the same bits as one at a time, 17-18 % faster at k = 40
+# (docs/facts.md). Gathering first is what lets the compiler vectorise: it cannot bound loads
+# through cam[i] from the caller's arrays, but can from a buffer allocated here. 64 observations
+# keep the buffers in L1 (256 and more were slower). The residuals alone gain nothing from it (the
+# gather costs what their projection does): they take one observation at a time. The kernels
+# compile with error_model="numpy": no Python check of a division, which is an exit from the loop.
 CHUNK = 64
 GATHERED = 15  # R (row-major), P - t, measured (u, v), sigma
 
@@ -196,7 +196,7 @@ def _gathered(G, j):
 def _project_rows(observation, fx, fy, skew, cx, cy):
     """(in front, r0, r1, w0, w1, p0, p1) of one observation: the whitened residual and the rows of
     d/dw (w0, w1) and d/dP (p0, p1) as 3-tuples, which the compiler keeps in registers; d/du =
-    -d/dP. No branch (a select at the end), so that a loop of it vectorises."""
+    -d/dP. The compiler turns its one branch into selects: a loop of it vectorises."""
     rotation, d, u, v, sigma = observation
     R00, R01, R02, R10, R11, R12, R20, R21, R22 = rotation
     d0, d1, d2 = d
@@ -204,6 +204,9 @@ def _project_rows(observation, fx, fy, skew, cx, cy):
     qy = R01 * d0 + R11 * d1 + R21 * d2
     qz = R02 * d0 + R12 * d1 + R22 * d2
     w = 1.0 / sigma
+    if not qz > 0.0:  # GTSAM's cheirality: residual 2 fx, zero Jacobians
+        zero = (0.0, 0.0, 0.0)
+        return False, 2.0 * fx * w, 2.0 * fx * w, zero, zero, zero, zero
     iz = 1.0 / qz
     x, y = qx * iz, qy * iz
     r0 = (fx * x + skew * y + cx - u) * w
@@ -215,12 +218,7 @@ def _project_rows(observation, fx, fy, skew, cx, cy):
     w1 = (b1 * qz - b2 * qy, b2 * qx, -b1 * qx)
     p0 = (R00 * a0 + R01 * a1 + R02 * a2, R10 * a0 + R11 * a1 + R12 * a2, R20 * a0 + R21 * a1 + R22 * a2)  # D R^T
     p1 = (R01 * b1 + R02 * b2, R11 * b1 + R12 * b2, R21 * b1 + R22 * b2)
-    front = qz > 0.0
-    if not front:  # GTSAM's cheirality: residual 2 fx, zero Jacobians
-        zero = (0.0, 0.0, 0.0)
-        r0 = r1 = 2.0 * fx * w
-        w0 = w1 = p0 = p1 = zero
-    return front, r0, r1, w0, w1, p0, p1
+    return True, r0, r1, w0, w1, p0, p1
 
 
 @numba.njit(cache=True, error_model="numpy")
