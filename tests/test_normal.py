@@ -92,6 +92,19 @@ def test_column_is_a_column_of_h(system):
         np.testing.assert_allclose(flat(lin.column(int(i))), H[:, i], atol=0)
 
 
+def test_combine_is_the_weighted_sum_of_the_columns():
+    """Step.combine (Eq. 19's Delta_2^b c) on the columns EBA slices out of a solve (not contiguous)."""
+    rng = np.random.default_rng(3)
+    solution = Step(rng.standard_normal((12, 4)), rng.standard_normal((7, 3, 4)))
+    columns = Step(solution.reduced[:, 1:], solution.points[:, :, 1:])
+    c = rng.standard_normal(3)
+    combined = columns.combine(c)
+    expected = sum((columns.column(i) * c[i] for i in range(1, 3)), columns.column(0) * c[0])
+    np.testing.assert_allclose(combined.reduced, expected.reduced, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(combined.points, expected.points, rtol=1e-14, atol=1e-15)
+    assert combined.points.shape == (7, 3)
+
+
 def test_times_matches_dense_product(system):
     _, lin, H = system
     x = lin.g

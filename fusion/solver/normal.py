@@ -64,7 +64,10 @@ class Step:
 
     def combine(self, coefficients: np.ndarray) -> "Step":
         """sum_i coefficients[i] * column(i) (Eq. 19: Delta_2^b c)."""
-        return Step(self.reduced @ coefficients, self.points @ coefficients)
+        # the points as one (3 np, k) matrix: one BLAS product instead of one per point (np.matmul
+        # on the (np, 3, k) stack), 0.02 against 0.2 ms at k = 40, the same bits (docs/facts.md)
+        points = self.points.reshape(-1, self.points.shape[-1]) @ coefficients
+        return Step(self.reduced @ coefficients, points.reshape(self.points.shape[:-1]))
 
     @classmethod
     def zeros_like(cls, other: "Step") -> "Step":
