@@ -154,7 +154,7 @@ class ProjectionFactors:
 # inputs (``_observation``) into the columns of a local buffer, then the projection and the products
 # run over the chunk as one loop that the compiler vectorises (4 observations per instruction); only
 # the sums into U, V, W and g stay one observation at a time, in the observations' order. Each
-# observation's arithmetic is unchanged: the same bits as one at a time, 17-18 % faster at k = 40
+# observation's arithmetic is unchanged: the same bits as one at a time, 14-18 % faster at k = 40
 # (docs/facts.md). Gathering first is what lets the compiler vectorise: it cannot bound loads
 # through cam[i] from the caller's arrays, but can from a buffer allocated here. 64 observations
 # keep the buffers in L1 (256 and more were slower). The residuals alone gain nothing from it (the
