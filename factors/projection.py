@@ -253,6 +253,7 @@ def _jacobians(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, cy):
 _A, _B, _GP, _GW, _UW, _E = 0, 6, 15, 18, 21, 27
 PRODUCTS = 28
 _UPPER3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_SYMMETRIC3 = ((0, 1, 2), (1, 3, 4), (2, 4, 5))  # entry (a, b) of a symmetric 3 x 3 in _UPPER3's order
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -313,21 +314,14 @@ def _normal_equations(R, t, points, cam, pt, measured, sigma, fx, fy, skew, cx, 
                 k = w_block[i]
                 first = not filled[k]
                 filled[k] = True
-                for x in range(6):
-                    a, b = _UPPER3[x]
-                    if first:
-                        W[k, 3 + a, b] = 0.0 - C[_A + x, j]
-                        W[k, 3 + b, a] = 0.0 - C[_A + x, j]
-                    else:
-                        W[k, 3 + a, b] -= C[_A + x, j]
-                        if a != b:
-                            W[k, 3 + b, a] -= C[_A + x, j]
                 for a in range(3):
                     for b in range(3):
+                        upper, lower = C[_B + 3 * a + b, j], C[_A + _SYMMETRIC3[a][b], j]
                         if first:
-                            W[k, a, b] = 0.0 + C[_B + 3 * a + b, j]
+                            W[k, a, b], W[k, 3 + a, b] = 0.0 + upper, 0.0 - lower
                         else:
-                            W[k, a, b] += C[_B + 3 * a + b, j]
+                            W[k, a, b] += upper
+                            W[k, 3 + a, b] -= lower
     for k in range(n_blocks):  # a block no observation adds to (none in a model's own pattern)
         if not filled[k]:
             W[k] = 0.0

@@ -287,9 +287,7 @@ class NormalEquations:
         if frozen is None:
             xc[:] = _cholesky_solve(S, r)
         elif len(frozen) < len(S):
-            active = np.ones(len(S), bool)
-            active[frozen] = False
-            keep = np.flatnonzero(active)
+            keep = np.delete(np.arange(len(S)), frozen)
             # rows, then columns: two gathers of whole rows, 0.04 ms at k = 40 against np.ix_'s 0.14
             xc[keep] = _cholesky_solve(S[keep][:, keep], r[keep])
         xp = back_substitute(self.W_blocks, b.row, b.point_ptr, V_inv, bp, xc)
