@@ -27,7 +27,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from factors.projection import Calibration
-from fusion.sequence.pipeline import FusionPipeline, Keyframe, KeyframeReport, KeyframeStatus, PipelineConfig
+from fusion.sequence import FrontEnd, Keyframe, KeyframeReport, KeyframeStatus, PipelineConfig
 
 log = logging.getLogger(__name__)
 
@@ -43,12 +43,12 @@ class EKFEstimator:
     name = "ekf"
 
     def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
-                 seed: int = 0, position_noise: tuple[float, float] = (0.05, 0.02),
+                 position_noise: tuple[float, float] = (0.05, 0.02),
                  heading_noise: float = 0.003, scale_noise: float = 0.003):
         """``gps_sigma``: the GPS error per axis (m) the filter assumes (a user rarely knows it)."""
         # one frame for the whole drive: neither re-registered nor refit
         front_config = replace(config, reregister_after_restart=False, refit_distance=0.0)
-        self.front = FusionPipeline(calibration, None, front_config, seed, name="ekf-odometry")
+        self.front = FrontEnd(calibration, front_config, name="ekf-odometry")
         self.gps_sigma = gps_sigma
         self.R_gps = np.eye(3) * gps_sigma**2
         self.position_noise, self.heading_noise, self.scale_noise = position_noise, heading_noise, scale_noise
@@ -68,21 +68,12 @@ class EKFEstimator:
     def registrations(self) -> list[dict]:
         return self.front.registrations
 
-    def rotations(self) -> None:
-        return None
-
-    def final_map(self) -> None:
-        return None  # a filter of positions: no points
-
-    def finish(self) -> None:
-        pass  # no final pass
-
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t0 = time.perf_counter()
         report = self.front.add_keyframe(keyframe)
         t1 = time.perf_counter()
         j = keyframe.index
-        if self.front.registration is not None and self.filter is None:
+        if self.front.registration.registered and self.filter is None:
             self._start = j
             self._init(self.front.positions()[j])
             report.status = KeyframeStatus.REGISTERED

@@ -32,7 +32,8 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from factors.projection import Calibration
-from fusion.sequence.pipeline import FusionPipeline, Keyframe, KeyframeReport, KeyframeStatus, PipelineConfig
+from fusion.errors import MethodError
+from fusion.sequence import FrontEnd, Keyframe, KeyframeReport, KeyframeStatus, PipelineConfig
 from fusion.sequence.sfm import SfMMap, triangulation_angle
 
 log = logging.getLogger(__name__)
@@ -49,10 +50,11 @@ class _Smoother:
 
     name = "smoother"
 
-    def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig, seed: int):
+    def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig):
         # one frame for the whole drive: neither re-registered nor refit
         front_config = replace(config, reregister_after_restart=False, refit_distance=0.0)
-        self.front = FusionPipeline(calibration, None, front_config, seed, name=f"{self.name}-front")
+        self.front = FrontEnd(calibration, front_config, name=f"{self.name}-front")
+        self.sfm = self.front.sfm
         self.calibration = calibration.undistorted.to_gtsam()
         self.pixel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
                                                     gtsam.noiseModel.Isotropic.Sigma(2, config.sfm.pixel_sigma))
@@ -87,20 +89,17 @@ class _Smoother:
     def final_map(self) -> SfMMap:
         """The smoother's own map: the points it estimated (the others never entered its graph)."""
         self._refresh_all()
-        return self.front.sfm.final_map(self._estimated_points())
+        return self.sfm.final_map(self._estimated_points())
 
     def _estimated_points(self) -> set[int]:
         return self.in_graph_points
-
-    def finish(self) -> None:
-        pass  # no final pass
 
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t0 = time.perf_counter()
         report = self.front.add_keyframe(keyframe)
         j = keyframe.index
         t1 = time.perf_counter()
-        if self.front.registration is not None:
+        if self.front.registration.registered:
             if not self.started:
                 self._start(j)
                 self.started = True
@@ -115,8 +114,8 @@ class _Smoother:
 
     # --- the factors of a keyframe ------------------------------------------------------------------
     def _pose(self, k: int) -> gtsam.Pose3:
-        sfm = self.front.sfm
-        return gtsam.Pose3(gtsam.Rot3(sfm.R[k]), sfm.t[k])
+        view = self.sfm.map
+        return gtsam.Pose3(gtsam.Rot3(view.R[k]), view.t[k])
 
     def _add_gps(self, graph: gtsam.NonlinearFactorGraph, k: int) -> None:
         gps = self.front.gps[k]
@@ -138,63 +137,62 @@ class _Smoother:
         """Projection factors of keyframe k's inlier observations of well-conditioned points; a point
         enters the graph with all its inlier views from keyframe ``first`` on at once (never with a
         single one). Returns the points keyframe k observes in the graph."""
-        sfm = self.front.sfm
-        o = sfm.obs[k]
+        view = self.sfm.map
+        alive, points = view.alive, view.points
         tracks = self._tracks(k, first)
         seen = set()
-        for i in np.flatnonzero((o.point >= 0) & o.inlier):
-            p = int(o.point[i])
-            if not sfm.alive[p] or not self._observable(p):
+        observations = self.sfm.views(k)
+        for p, uv in zip(observations.point.tolist(), observations.uv):
+            if not alive[p] or not self._observable(p):
                 continue
             if p not in self.in_graph_points:
                 views, angle = tracks[p]
                 if len(views) < 3 or angle < MIN_ANGLE_DEG:
                     continue  # ill-conditioned: kept out of the graph
-                values.insert(L(p), sfm.points[p])
+                values.insert(L(p), points[p])
                 # a weak anchor: a point that turns behind a camera (zero Jacobian) or loses its
                 # parallax would make the system indeterminate
-                graph.add(gtsam.PriorFactorPoint3(L(p), sfm.points[p], self.point_anchor))
+                graph.add(gtsam.PriorFactorPoint3(L(p), points[p], self.point_anchor))
                 self.in_graph_points.add(p)
-                for kk, ii in views:
-                    graph.add(gtsam.GenericProjectionFactorCal3_S2(sfm.obs[kk].uv[ii], self.pixel, X(kk), L(p),
-                                                                   self.calibration))
+                for kk, view_uv in views:
+                    graph.add(gtsam.GenericProjectionFactorCal3_S2(view_uv, self.pixel, X(kk), L(p), self.calibration))
             else:
-                graph.add(gtsam.GenericProjectionFactorCal3_S2(o.uv[i], self.pixel, X(k), L(p), self.calibration))
+                graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, self.pixel, X(k), L(p), self.calibration))
             seen.add(p)
         return seen
 
-    def _tracks(self, k: int, first: int) -> dict[int, tuple[list[tuple[int, int]], float]]:
+    def _tracks(self, k: int, first: int) -> dict[int, tuple[list[tuple[int, np.ndarray]], float]]:
         """For every point keyframe k observes that is not in the graph yet: its inlier views
-        (keyframe, observation) from keyframe ``first`` on (within a track's span), in keyframe order,
-        and the triangulation angle between the first and the last of them. One sort over the span's
+        (keyframe, pixel) from keyframe ``first`` on (within a track's span), in keyframe order, and
+        the triangulation angle between the first and the last of them. One sort over the span's
         observations, not one search per point (which was a third of an iSAM2 run's time)."""
-        sfm = self.front.sfm
+        sfm = self.sfm
         frames = range(max(first, k - sfm.config.max_track_span + 1), k + 1)
-        where = [np.flatnonzero((sfm.obs[kk].point >= 0) & sfm.obs[kk].inlier) for kk in frames]
-        frame = np.repeat(np.arange(frames.start, frames.stop), [len(w) for w in where])
-        index = np.concatenate(where)
-        point = np.concatenate([sfm.obs[kk].point[w] for kk, w in zip(frames, where)])
+        views = [sfm.views(kk) for kk in frames]
+        frame = np.repeat(np.arange(frames.start, frames.stop), [len(v.point) for v in views])
+        uv = np.concatenate([v.uv for v in views])
+        point = np.concatenate([v.point for v in views])
         order = np.argsort(point, kind="stable")  # stable: keyframe order, then observation order
-        frame, index, point = frame[order], index[order], point[order]
-        o = sfm.obs[k]
-        wanted = np.array([p for p in np.unique(o.point[(o.point >= 0) & o.inlier]).tolist()
+        frame, uv, point = frame[order], uv[order], point[order]
+        wanted = np.array([p for p in np.unique(views[-1].point).tolist()
                            if p not in self.in_graph_points], np.int64)  # the points not in the graph yet
         lo, hi = np.searchsorted(point, wanted), np.searchsorted(point, wanted, side="right")
-        angle = triangulation_angle(sfm.points[wanted], sfm.t[frame[lo]], sfm.t[frame[hi - 1]])
-        return {int(p): (list(zip(frame[a:b].tolist(), index[a:b].tolist())), float(angle[n]))
+        view = sfm.map
+        angle = triangulation_angle(view.points[wanted], view.t[frame[lo]], view.t[frame[hi - 1]])
+        return {int(p): (list(zip(frame[a:b].tolist(), uv[a:b])), float(angle[n]))
                 for n, (p, a, b) in enumerate(zip(wanted, lo, hi))}
 
     def _write_back(self, j: int, estimate_pose, estimate_point, exists) -> None:
         """The smoother's estimate of the recent keyframes and their points into the front end's map."""
-        sfm = self.front.sfm
+        sfm = self.sfm
         for k in range(max(0, j - sfm.config.N), j + 1):
             if exists(X(k)):
                 pose = estimate_pose(X(k))
                 sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
-        recent = np.concatenate([sfm.obs[k].point for k in range(max(0, j - 2), j + 1)])
-        for p in np.unique(recent[recent >= 0]).tolist():
+        recent = np.concatenate([sfm.views(k, inliers=False).point for k in range(max(0, j - 2), j + 1)])
+        for p in np.unique(recent).tolist():
             if p in self.in_graph_points and exists(L(p)):
-                sfm.set_point(p, estimate_point(L(p)))
+                sfm.set_points(np.array([p]), estimate_point(L(p))[None])
 
     # --- what each smoother does ------------------------------------------------------------------
     def _first_keyframe(self, j: int) -> int:
@@ -219,10 +217,9 @@ class ISAM2Estimator(_Smoother):
     name = "isam2"
 
     def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
-                 seed: int = 0, relinearize_threshold: float = 1.0, relinearize_skip: int = 50,
-                 partial_relinearization: bool = True):
+                 relinearize_threshold: float = 1.0, relinearize_skip: int = 50, partial_relinearization: bool = True):
         """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it)."""
-        super().__init__(calibration, gps_sigma, config, seed)
+        super().__init__(calibration, gps_sigma, config)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
         params.relinearizeSkip = relinearize_skip
@@ -285,28 +282,28 @@ class ISAM2Estimator(_Smoother):
             except RuntimeError as exc:
                 named = _named_points(exc) - drop
                 if not named:
-                    raise RuntimeError(f"iSAM2 cannot be rebuilt: {_brief(exc, 120)}") from None
+                    raise MethodError(f"iSAM2 cannot be rebuilt: {_brief(exc, 120)}") from None
                 log.warning("iSAM2 rebuild failed near point(s) %s: dropped", sorted(named))
                 drop = named
-        raise RuntimeError(f"iSAM2 cannot be rebuilt after dropping points {MAX_REBUILDS} times")
+        raise MethodError(f"iSAM2 cannot be rebuilt after dropping points {MAX_REBUILDS} times")
 
     def _map_values(self, factors: gtsam.NonlinearFactorGraph) -> gtsam.Values:
-        sfm = self.front.sfm
         values = gtsam.Values()
         keys = set(factors.keyVector())
-        for k in range(sfm.n_keyframes):
+        for k in range(self.sfm.n_keyframes):
             if X(k) in keys:
                 values.insert(X(k), self._pose(k))
+        points = self.sfm.map.points
         for p in self.in_graph_points:
             if L(p) in keys:
-                values.insert(L(p), sfm.points[p])
+                values.insert(L(p), points[p])
         return values
 
     def _refresh_all(self) -> None:
         if self.isam is None:
             return
         estimate = self.isam.calculateEstimate()
-        sfm = self.front.sfm
+        sfm = self.sfm
         for k in range(sfm.n_keyframes):
             if estimate.exists(X(k)):
                 pose = estimate.atPose3(X(k))
@@ -325,9 +322,9 @@ class FixedLagEstimator(_Smoother):
     name = "isam2-window"
 
     def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
-                 seed: int = 0, relinearize_threshold: float = 1.0, relinearize_skip: int = 10):
+                 relinearize_threshold: float = 1.0, relinearize_skip: int = 10):
         """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it)."""
-        super().__init__(calibration, gps_sigma, config, seed)
+        super().__init__(calibration, gps_sigma, config)
         self.lag = float(config.k - 1)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
@@ -400,7 +397,7 @@ class FixedLagEstimator(_Smoother):
         estimate = self.smoother.calculateEstimate()
         keys = np.array(estimate.keys(), dtype=np.uint64) >> np.uint64(56)
         self.variables.append((int(np.sum(keys == ord("x"))), int(np.sum(keys == ord("l")))))  # (poses, points)
-        sfm = self.front.sfm
+        sfm = self.sfm
         for k in range(self._first_keyframe(j), j + 1):  # the window; what leaves it keeps its last estimate
             if estimate.exists(X(k)):
                 pose = estimate.atPose3(X(k))
@@ -418,10 +415,10 @@ class FixedLagEstimator(_Smoother):
             except RuntimeError as exc:
                 named = _named_points(exc) - drop
                 if not named:
-                    raise RuntimeError(f"the fixed-lag smoother cannot be rebuilt: {_brief(exc, 120)}") from None
+                    raise MethodError(f"the fixed-lag smoother cannot be rebuilt: {_brief(exc, 120)}") from None
                 log.warning("fixed-lag rebuild failed near point(s) %s: dropped", sorted(named))
                 drop = drop | named
-        raise RuntimeError(f"the fixed-lag smoother cannot be rebuilt after dropping points {MAX_REBUILDS} times")
+        raise MethodError(f"the fixed-lag smoother cannot be rebuilt after dropping points {MAX_REBUILDS} times")
 
     def _refresh_all(self) -> None:
         pass  # every keyframe's estimate was written back while it was in the window

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion import FusionError, InputError
-from fusion.sequence import PipelineConfig
+from fusion.sequence.config import choices, flag, option_fields, option_type, tuple_length
 
 from . import program
 from .config import load_toml
@@ -104,21 +104,9 @@ def cmd_run(args) -> None:
 
     from .runner import RunSpec, run
 
-    if args.k < 2:
-        raise InputError(f"--k must be at least 2, got {args.k}")
-    if not args.registration_distance > 0:
-        raise InputError(f"--registration-distance must be positive, got {args.registration_distance}")
-    if not args.refit_distance >= 0:
-        raise InputError(f"--refit-distance must be 0 (never) or positive, got {args.refit_distance}")
-    if args.lever_arm is not None and not all(np.isfinite(args.lever_arm)):
-        raise InputError(f"--lever-arm must be 3 finite numbers (m, camera frame), got {args.lever_arm}")
-    spec = RunSpec(args.method, k=args.k, weight_scale=args.weight_scale, seed=args.seed,
-                   registration_distance=args.registration_distance, refit_distance=args.refit_distance,
-                   lever_arm=None if args.lever_arm is None else tuple(args.lever_arm), damping=args.damping,
-                   gps_keyframes=args.gps_keyframes, final=args.final, gps_bias=args.gps_bias,
-                   gps_bias_tau=args.gps_bias_tau, final_weight_scale=args.final_weight_scale)
+    spec = RunSpec.of(args.method, **options_of(args))
     if args.images is not None:
-        scenario, fps = _image_scenario(args)
+        scenario, fps = _image_scenario(args, spec.config.seed)
     else:
         if args.calib or args.gps:
             raise InputError("--calib and --gps go with --images (a scenario directory has its own)")
@@ -139,7 +127,7 @@ def cmd_run(args) -> None:
               f"(front end {fps:.1f} images/s)")
 
 
-def _image_scenario(args):
+def _image_scenario(args, seed: int):
     """A user's frames, calibration and GPS log as a scenario (written to OUT/scenario/)."""
     from fusion.sequence.inputs import frame_times, image_scenario, open_frames, read_calibration, read_gps_log
     from fusion.sequence.scenario import write_scenario
@@ -157,7 +145,7 @@ def _image_scenario(args):
         raise InputError(f"{args.gps}: no GPS fix inside the frames' time span "
                          f"({times[0]:.3f} to {times[-1]:.3f} s; check --start-time / --times)")
     with _progress("images", frames.count) as progress:
-        scenario, fps = image_scenario(frames, calibration, gps, times, seed=args.seed, progress=progress)
+        scenario, fps = image_scenario(frames, calibration, gps, times, seed=seed, progress=progress)
     write_scenario(args.out / "scenario", scenario)
     return scenario, fps
 
@@ -185,17 +173,7 @@ def cmd_reproduce(args) -> None:
     from .reproduce import ReproduceConfig, reproduce
 
     config = ReproduceConfig.from_dict(load_toml(args.config) if args.config else {})
-    options = {name: getattr(args, name)
-               for name in ("damping", "gps_keyframes", "final", "gps_bias", "gps_bias_tau", "final_weight_scale")}
-    config = replace(config, **{name: value for name, value in options.items() if value is not None})
-    if config.gps_bias != "none" and config.final != "global":
-        raise InputError("--gps-bias markov weights the GPS term of the global pass: it needs --final global")
-    if not config.gps_bias_tau > 0:
-        raise InputError(f"--gps-bias-tau must be > 0 s, got {config.gps_bias_tau}")
-    if not config.final_weight_scale > 0:
-        raise InputError(f"--final-weight-scale must be > 0, got {config.final_weight_scale}")
-    if config.final_weight_scale != 1.0 and config.final != "global":
-        raise InputError("--final-weight-scale scales the weight of the global pass: it needs --final global")
+    config = replace(config, options=replace(config.options, **options_of(args)))
     jobs = args.jobs or max(1, os.cpu_count() or 1)
     t0 = time.perf_counter()
     written = reproduce(args.out, config, args.scenario, args.quick, jobs, args.dask_scheduler,
@@ -282,6 +260,37 @@ class _progress:
             self.bar.close()
 
 
+# --- the options of a run, from PipelineConfig's fields ----------------------------------------------
+def add_option_flags(parser: argparse.ArgumentParser, exclude: tuple[str, ...] = (),
+                     title: str = "options of the run (every default is the paper's)") -> None:
+    """A flag per option field of ``PipelineConfig`` (its help, choices, type and default); a flag not
+    given is absent from the namespace (``options_of``)."""
+    group = parser.add_argument_group(title)
+    for f, opt in option_fields():
+        if f.name in exclude:
+            continue
+        default = "none" if f.default is None else f"{f.default:g}" if isinstance(f.default, float) else f.default
+        kwargs = {"dest": f.name, "default": argparse.SUPPRESS, "help": f"{opt.help} (default: {default})"}
+        values, length = choices(f.name), tuple_length(f.name)
+        if option_type(f.name) is bool:
+            kwargs.update(action="store_true", help=f"{opt.help}")
+        elif values is not None:
+            kwargs.update(choices=values)
+        elif length is not None:
+            kwargs.update(type=float, nargs=length, metavar=opt.metavar)
+        else:
+            kwargs.update(type=option_type(f.name), metavar=opt.metavar)
+        group.add_argument(flag(f.name), **kwargs)
+
+
+def options_of(args: argparse.Namespace) -> dict:
+    """The options given on the command line (``add_option_flags``), by field name."""
+    out = {f.name: getattr(args, f.name) for f, _ in option_fields() if hasattr(args, f.name)}
+    if out.get("lever_arm") is not None:
+        out["lever_arm"] = tuple(out["lever_arm"])
+    return out
+
+
 # --- entry point -----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gpsfusion", description="GPS + SfM fusion by constrained BA (Lhuillier 2011)")
@@ -302,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", type=Path, required=True)
     sim.set_defaults(func=cmd_simulate)
 
-    from .runner import METHODS
+    from .methods import METHODS
 
     run = sub.add_parser("run", help="run one method over a scenario, or over your own images and GPS log")
     source = run.add_mutually_exclusive_group(required=True)
@@ -315,35 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--start-time", type=float, help="time of the first frame in the GPS log's clock "
                      "(POSIX s for NMEA / GPX; default: the first fix)")
     run.add_argument("--times", type=Path, help="one time per frame (s, GPS clock) instead of --fps/--start-time")
-    run.add_argument("--method", choices=METHODS, required=True)
-    run.add_argument("--k", type=int, default=40, help="keyframes of the fusion window (Sec. 5.1)")
-    run.add_argument("--weight-scale", type=float, default=1.0, help="beta (UBA) or gamma (IBA) times this")
-    run.add_argument("--seed", type=int, default=0, help="seed of the RANSAC draws")
-    run.add_argument("--registration-distance", type=float, default=PipelineConfig.registration_distance,
-                     help="m of GPS travel between t0 and t1 of the registration (Sec. 5.1; default %(default)g)")
-    run.add_argument("--refit-distance", type=float, default=PipelineConfig.refit_distance,
-                     help="m of GPS travel from t0 at which the registration's heading and scale are refit "
-                          "to all GPS so far (default %(default)g; 0: never)")
-    run.add_argument("--lever-arm", type=float, nargs=3, metavar=("LX", "LY", "LZ"),
-                     help="the GPS antenna in the camera frame (m; x right, y down, z forward): the GPS "
-                          "measures t + R l")
-    run.add_argument("--gps-keyframes", choices=["newest", "window"], default="newest",
-                     help="window: the newest keyframe's GPS target is its SfM position plus the mean GPS-minus-SfM "
-                          "offset over the window's keyframes (beyond the paper)")
-    run.add_argument("--final", choices=["none", "global"], default="none",
-                     help="global: after the last keyframe, one constrained BA of the method over the whole map "
-                          "with every keyframe's GPS (beyond the paper)")
-    run.add_argument("--damping", choices=["paper", "warm"], default="paper",
-                     help="warm: each fusion's lambda starts from the previous one's last accepted lambda "
-                          "(beyond the paper)")
-    run.add_argument("--gps-bias", choices=["none", "markov"], default="none",
-                     help="markov: the global pass's GPS term (UBA, IBA) takes the GPS error for a Gauss-Markov "
-                          "bias, eliminated: c^T Q c instead of ||c||^2 (beyond the paper)")
-    run.add_argument("--gps-bias-tau", type=float, default=PipelineConfig.gps_bias_tau, metavar="SECONDS",
-                     help="the bias's correlation time (default %(default)g s: the simulated receiver's)")
-    run.add_argument("--final-weight-scale", type=float, default=PipelineConfig.final_weight_scale, metavar="S",
-                     help="the global pass's beta (UBA) or gamma (IBA) of Eq. 22 times this (default %(default)g; "
-                          "gamma x 10: a weaker pull to the GPS)")
+    run.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}")
+    add_option_flags(run)
     run.add_argument("--out", type=Path, required=True)
     run.set_defaults(func=cmd_run)
 
@@ -353,13 +335,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--quick", action="store_true", help="the short scenario (a few minutes)")
     rep.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
     rep.add_argument("--dask-scheduler", metavar="ADDRESS", help="send the runs to a Dask distributed cluster")
-    for flag, choices in (("--damping", ["paper", "warm"]), ("--gps-keyframes", ["newest", "window"]),
-                          ("--final", ["none", "global"]), ("--gps-bias", ["none", "markov"])):
-        rep.add_argument(flag, choices=choices, help="the fusion runs' option of `gpsfusion run` (beyond the "
-                         "paper; default: the config's, else the paper's)")
-    rep.add_argument("--gps-bias-tau", type=float, metavar="SECONDS", help="with --gps-bias markov: its correlation time")
-    rep.add_argument("--final-weight-scale", type=float, metavar="S",
-                     help="with --final global: the global pass's beta (UBA) or gamma (IBA) times this")
+    add_option_flags(rep, exclude=("k",), title="options of every run (each run takes those that apply to its "
+                     "method; default: the config's [options], else the paper's)")
     rep.add_argument("--out", type=Path, required=True)
     rep.add_argument("--update-reference", type=Path, nargs="?", const=Path("benchmarks/reference"),
                      metavar="DIR", help="copy the resulting CSVs into the checkout's reference folder "

@@ -11,9 +11,11 @@ import numpy as np
 import pandas as pd
 
 from fusion import InputError
+from fusion.sequence import PipelineConfig
+from fusion.sequence.config import option_fields
 from fusion.sequence.inputs import load_toml
 
-__all__ = ["count", "dataclass_from_dict", "finite_number", "list_of", "load_toml", "rows_of"]
+__all__ = ["count", "dataclass_from_dict", "finite_number", "list_of", "load_toml", "options_from_toml", "rows_of"]
 
 T = TypeVar("T")
 Parser = Callable[[Any, str], Any]
@@ -43,6 +45,21 @@ def list_of(kind: type) -> Parser:
             raise InputError(f"{where}: expected a list of {kind.__name__}, got {value!r}")
         return tuple(value)
     return parse
+
+
+def options_from_toml(value: Any, where: str) -> PipelineConfig:
+    """A TOML table of run options (``PipelineConfig``'s option fields, e.g. ``final = "global"``)."""
+    if not isinstance(value, dict):
+        raise InputError(f"{where}: expected a table of options")
+    known = [f.name for f, _ in option_fields()]
+    unknown = sorted(set(value) - set(known))
+    if unknown:
+        raise InputError(f"{where}: unknown option(s) {unknown}; known: {known}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+    try:
+        return PipelineConfig(**values)
+    except InputError as exc:
+        raise InputError(f"{where}: {exc}") from None
 
 
 def rows_of(n: int) -> Parser:

@@ -28,7 +28,7 @@ from fusion.sequence.geodesy import LocalFrame
 from fusion.sequence.inputs import frame_times, image_scenario, open_frames, read_calibration
 from fusion.sequence.registration import fit_heading_scale
 from fusion.sequence.scenario import Measurements, Scenario
-from fusion.sequence.sfm import MAX_TRACK_VIEWS
+from fusion.sequence.sfm import MAX_TRACK_VIEWS, split_tracks
 from fusion.sequence.trajectory import Trajectory, from_positions, read_kitti_poses
 
 from .gps_model import GPSModel, simulate_gps
@@ -65,25 +65,6 @@ def _data_file(name: str) -> Path:
 def kitti_trajectory(sequence: str, data: Path | None = None) -> Trajectory:
     """A KITTI odometry ground truth (``data/kitti/<sequence>.txt``), levelled, body axes."""
     return read_kitti_poses(data_root(data) / "kitti" / f"{sequence}.txt")
-
-
-def split_tracks(frame: np.ndarray, landmark: np.ndarray, max_length: int = MAX_TRACK_VIEWS,
-                 first_length: np.ndarray | None = None) -> np.ndarray:
-    """Track ids for observations (frame, landmark) sorted by (landmark, frame): a landmark's run of
-    consecutive frames is one track, cut every ``max_length`` views (Sec. 4.3). Returns -1 for an
-    observation left alone by a cut or a gap. ``first_length[landmark]`` is the length of the first
-    piece of a run that starts at frame 0 (it began before the data did)."""
-    track = np.full(len(frame), -1, np.int64)
-    next_id = 0
-    start = 0
-    for i in range(1, len(frame) + 1):
-        limit = max_length if first_length is None or frame[start] != 0 else first_length[landmark[start]]
-        if i == len(frame) or landmark[i] != landmark[start] or frame[i] != frame[i - 1] + 1 or i - start == limit:
-            if i - start >= 2:
-                track[start:i] = next_id
-                next_id += 1
-            start = i
-    return track
 
 
 def kitti00_scenario(low_cost_gps: bool = False, seed: int = 2011, data: Path | None = None) -> Scenario:

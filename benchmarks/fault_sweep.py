@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> None:
             write_scenario(scenario_dir, simulate(SimulationConfig.from_dict({**QUICK, **override})))
         summaries = run_all(plan(config), scenario_dir, out, args.jobs, None, report=lambda line: None)
         for method in METHODS:
-            s = summaries[RunSpec(method, 40).name]
+            s = summaries[RunSpec.of(method, k=40).name]
             statuses = s["statuses"]
             rows.append({
                 "fault": fault, "method": method,

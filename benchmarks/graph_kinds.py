@@ -55,20 +55,20 @@ def measure(kind: str, repeats: int) -> list[dict]:
     gps = arguments["gps"]
     if gps is None:
         probe = FusionProblem(graph, x_star, {key: np.zeros(3)}, fixed)
-        gps = probe.model.position(probe.x_star, key) + np.asarray(arguments["gps_offset"])
+        gps = probe.position(key) + np.asarray(arguments["gps_offset"])
     rows, finals = [], {}
     dense_limit = models.DENSE_LIMIT
     for sparse in (False, True):
         models.DENSE_LIMIT = dict.fromkeys(dense_limit, 0) if sparse else dense_limit
         try:
             problem = FusionProblem(graph, x_star, {key: gps}, fixed)
-            linear = problem.model.linearize(problem.x_star)
+            linear = problem.model.linearize(problem._x_star)
             for strategy in (UBA(), IBA(), EBA()):
                 result = strategy.refine(problem)
                 finals.setdefault(strategy.name, []).append(result.gps_distance_final)
                 rows.append({
                     "graph": kind, "factors": graph.size(), "unknowns": linear.U.shape[0] + 3 * linear.V.shape[0],
-                    "path": ("fast" if type(problem.model).__name__ == "ProjectionModel" else "generic")
+                    "path": ("fast" if problem.fast_path else "generic")
                     + ("/sparse" if linear.sparse else "/dense"),
                     "strategy": strategy.name, "refine_ms": 1e3 * _median_time(lambda s=strategy, p=problem: s.refine(p),
                                                                                repeats),

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from . import program
-from .window import make_window
+from fusion.synthetic import make_window
 from .window_speed import gtsam_uba_optimizer
 
 
@@ -44,7 +44,7 @@ def _measure(name: str, k: int, matches: int, repeats: int, queue) -> None:
         run()
         times.append(time.perf_counter() - t0)
     queue.put((float(np.median(times)), resident, _peak_mb(), len(problem.model.factors),
-               problem.model.linearize(problem.x_star).sparse))
+               problem.model.linearize(problem._x_star).sparse))
 
 
 def _status_mb(field: str) -> float:

@@ -12,7 +12,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -72,7 +72,7 @@ def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
     from .runner import run
 
     single_threaded_blas()
-    summary, _ = run(RunSpec(**spec_dict), read_scenario(scenario_dir), Path(out_dir))
+    summary, _ = run(RunSpec.from_dict(spec_dict), read_scenario(scenario_dir), Path(out_dir))
     return summary
 
 
@@ -102,7 +102,7 @@ class RunJob:
         return self.out_dir / "summary.json"
 
     def task(self, label: str) -> Task:
-        return Task(run_one, (asdict(self.spec), str(self.scenario_dir), str(self.out_dir)), label)
+        return Task(run_one, (self.spec.to_dict(), str(self.scenario_dir), str(self.out_dir)), label)
 
 
 def run_jobs(runs: Sequence[RunJob], jobs: int, dask_scheduler: str | None,

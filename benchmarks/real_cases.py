@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> None:
     for case, scenario in cases.items():
         write_scenario(args.out / case / "scenario", scenario)
         for method in METHODS:
-            s, _ = run(RunSpec(method), scenario, args.out / case / method)
+            s, _ = run(RunSpec.of(method), scenario, args.out / case / method)
             gt, gps = s["location_error_gt_m"], s["location_error_gps_m"]
             rows.append({"case": case, "method": method, "m_gt": gt["mean"], "sigma_gt": gt["std"], "max_gt": gt["max"],
                          "m_gps": gps["mean"], "max_gps": gps["max"], "keyframes": s["keyframes"],

@@ -15,7 +15,7 @@ import json
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +24,10 @@ import pandas as pd
 from fusion import InputError
 from fusion.sequence import PipelineConfig
 
-from .config import dataclass_from_dict, list_of, load_toml, read_results
+from .config import dataclass_from_dict, list_of, load_toml, options_from_toml, read_results
+from .methods import FUSION_METHODS, method
 from .parallel import RunJob, run_jobs
-from .runner import FUSION_METHODS, RunSpec, atomic_write, versions
+from .runner import RunSpec, atomic_write, versions
 
 log = logging.getLogger(__name__)
 
@@ -58,36 +59,26 @@ PAPER_TABLE4 = pd.DataFrame([
 
 @dataclass(frozen=True)
 class ReproduceConfig:
-    """What ``reproduce`` runs (a TOML file may override any field)."""
+    """What ``reproduce`` runs (a TOML file may override any field; its ``[options]`` table, like the
+    command line's option flags, any option of ``PipelineConfig``)."""
 
     scenario_config: str = ""  # a simulate TOML (relative to benchmarks/configs/ or absolute); "" = default paper
     methods: tuple[str, ...] = ("sfm", "gps", "uba", "iba", "eba", "isam2", "ekf")
     k: tuple[int, ...] = (40, 30)
     sweep: tuple[float, ...] = SWEEP
-    seed: int = 0
-    # the fusion runs' options beyond the paper (``gpsfusion run --damping`` etc.); the defaults are the paper's
-    damping: str = PipelineConfig.damping
-    gps_keyframes: str = PipelineConfig.gps_keyframes
-    final: str = PipelineConfig.final
-    gps_bias: str = PipelineConfig.gps_bias
-    gps_bias_tau: float = PipelineConfig.gps_bias_tau
-    final_weight_scale: float = PipelineConfig.final_weight_scale
+    options: PipelineConfig = PipelineConfig()  # every run's options, each run taking those that apply to it
 
     @classmethod
     def from_dict(cls, data: dict) -> "ReproduceConfig":
         return dataclass_from_dict(cls, data, "reproduce config",
-                                   {"methods": list_of(str), "k": list_of(int), "sweep": list_of(float)})
+                                   {"methods": list_of(str), "k": list_of(int), "sweep": list_of(float),
+                                    "options": options_from_toml})
 
-    def spec(self, method: str, k: int, **fields) -> RunSpec:
-        """The run of ``method`` at window size ``k``; a fusion BA carries the options (``gps_bias``
-        and ``final_weight_scale`` only UBA and IBA: EBA's constraint has no GPS term to weight)."""
-        options = {}
-        if method in FUSION_METHODS:
-            options.update(damping=self.damping, gps_keyframes=self.gps_keyframes, final=self.final)
-        if method in ("uba", "iba"):
-            options.update(gps_bias=self.gps_bias, gps_bias_tau=self.gps_bias_tau,
-                           final_weight_scale=self.final_weight_scale)
-        return RunSpec(method, k, seed=self.seed, uncertainty=False, **options, **fields)
+    def spec(self, name: str, k: int, **options) -> RunSpec:
+        """The run of method ``name`` at window size ``k`` with the options that apply to it."""
+        roles = method(name).roles
+        config = replace(self.options, k=k, **options)
+        return RunSpec(name, config if roles is None else config.for_method(roles))
 
 
 def plan(config: ReproduceConfig) -> list[RunSpec]:
@@ -126,7 +117,7 @@ def location_row(method: str, summary: dict) -> dict:
 def image_ratio(out: Path, name: str, k: int) -> np.ndarray:
     """e_method^i / e_sfm^i over keyframes (RMS reprojection errors of the fusion window, Sec. 5.2)."""
     method = _keyframes(out, name)["rms_px"].to_numpy()
-    sfm = _keyframes(out, RunSpec("sfm", k).name)["rms_px"].to_numpy()
+    sfm = _keyframes(out, RunSpec.of("sfm", k=k).name)["rms_px"].to_numpy()
     ratio = method / sfm
     return ratio[np.isfinite(ratio)]
 
@@ -147,10 +138,10 @@ def tables(specs: list[RunSpec], summaries: dict[str, dict], out: Path, config: 
     table3 = pd.DataFrame([location_row(m, summaries[config.spec(m, k_second).name]) for m in fusion])
     rows4 = []
     for spec in specs:
-        if spec.weight_scale != 1.0:
+        if spec.config.weight_scale != 1.0:
             s = summaries[spec.name]
             r = image_ratio(out, spec.name, spec.k)
-            rows4.append({"method": spec.method, "weight": WEIGHT_LABEL.get(spec.weight_scale, f"x{spec.weight_scale:g}"),
+            rows4.append({"method": spec.method, "weight": WEIGHT_LABEL.get(spec.config.weight_scale, f"x{spec.config.weight_scale:g}"),
                           "m_gps": s["location_error_gps_m"]["mean"], "max_gps": s["location_error_gps_m"]["max"],
                           "m_gt": s["location_error_gt_m"]["mean"], "max_gt": s["location_error_gt_m"]["max"],
                           "m_2d": r.mean(), "max_2d": r.max()})
@@ -164,10 +155,10 @@ def runs_table(specs: list[RunSpec], summaries: dict[str, dict], scenario_hash: 
     for spec in specs:
         s = summaries[spec.name]
         v = s["versions"]
-        has_reference = spec.method in FUSION_METHODS and RunSpec("sfm", spec.k).name in names
+        has_reference = spec.method in FUSION_METHODS and RunSpec.of("sfm", k=spec.k).name in names
         ratio = image_ratio(out, spec.name, spec.k) if has_reference else np.array([np.nan])
         rows.append({
-            "run": spec.name, **asdict(spec),
+            "run": spec.name, **spec.to_dict(),
             "m_gps": s["location_error_gps_m"]["mean"], "max_gps": s["location_error_gps_m"]["max"],
             "m_gt": s["location_error_gt_m"]["mean"], "max_gt": s["location_error_gt_m"]["max"],
             "m_2d": float(np.mean(ratio)), "max_2d": float(np.max(ratio)),
@@ -175,7 +166,7 @@ def runs_table(specs: list[RunSpec], summaries: dict[str, dict], scenario_hash: 
             "time_per_keyframe_median_s": s["time_per_keyframe_s"]["median"],
             "time_per_keyframe_mean_s": s["time_per_keyframe_s"]["mean"], "wall_s": s["wall_s"],
             "package_version": v.get("gps-sfm-fusion"), "gtsam_version": v.get("gtsam"),
-            "numpy_version": v.get("numpy"), "config_hash": _hash({"scenario": scenario_hash, "run": asdict(spec)}),
+            "numpy_version": v.get("numpy"), "config_hash": _hash({"scenario": scenario_hash, "run": spec.to_dict()}),
         })
     return pd.DataFrame(rows)
 
@@ -206,7 +197,7 @@ def figures(out: Path, scenario, config: ReproduceConfig) -> list[str]:
               for m in config.methods if m not in ("sfm",)}
     tracks["gt"] = gt
     if "sfm" in config.methods:
-        tracks_with_sfm = {**tracks, "sfm": _keyframes(out, RunSpec("sfm", k_main).name)[["x", "y", "z"]].to_numpy()}
+        tracks_with_sfm = {**tracks, "sfm": _keyframes(out, RunSpec.of("sfm", k=k_main).name)[["x", "y", "z"]].to_numpy()}
     else:
         tracks_with_sfm = tracks
     top_view(out / "topview.png", tracks_with_sfm, title="all methods, whole drive")
@@ -357,9 +348,10 @@ def claims(runs: pd.DataFrame, k: int = 40) -> list[str]:
       on a long drive (SfM error above 100 m), by more than 3x on a short one;
     - the fusion BAs keep the image error near SfM's (mean ratio e_method / e_sfm below 1.10)."""
     problems = []
-    if RunSpec("sfm", k).name not in runs.index:
+    sfm_run = RunSpec.of("sfm", k=k).name
+    if sfm_run not in runs.index:
         return problems
-    sfm = runs.at[RunSpec("sfm", k).name, "m_gt"]
+    sfm = runs.at[sfm_run, "m_gt"]
     factor = 10.0 if sfm > 100.0 else 3.0
     main = runs[runs["method"].isin(FUSION_METHODS) & (runs["k"] == k) & (runs["weight_scale"] == 1.0)]
     for name in main.index:

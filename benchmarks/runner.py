@@ -22,102 +22,81 @@ import json
 import logging
 import os
 import platform
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
-from fusion import STRATEGIES, InputError, make_strategy
-from fusion.sequence import Estimator, FusionPipeline, GPSOnly, PipelineConfig, Scenario, SequenceResult, run_sequence
+from fusion.sequence import Estimator, PipelineConfig, Scenario, SequenceResult, run_sequence
+from fusion.sequence.config import ROLES
 from fusion.sequence.run import STAGES, reprojection_rms
 from fusion.sequence.scenario import save_npz
 from fusion.sequence.sfm import SfMMap
 from fusion.sequence.trajectory import Trajectory, write_tum
 
 from . import program
-from .gps_model import BASELINE_GPS_SIGMA
+from .methods import BASELINES, FUSION_METHODS, METHODS, method  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
-FUSION_METHODS = tuple(STRATEGIES)  # uba, iba, eba
-BASELINES = ("isam2", "isam2-window", "ekf")  # told a GPS sigma (RunSpec.gps_sigma_scale)
-METHODS = ("sfm", "gps", *FUSION_METHODS, *BASELINES)
-
-
 @dataclass(frozen=True)
 class RunSpec:
-    """Everything that defines a run (its provenance)."""
+    """Everything that defines a run (its provenance): a method and the options it runs with."""
 
     method: str
-    k: int = 40
-    weight_scale: float = 1.0  # beta (UBA) or gamma (IBA) times this (Table 4)
-    seed: int = 0
-    registration_distance: float = PipelineConfig.registration_distance  # m of GPS between t0 and t1
-    refit_distance: float = PipelineConfig.refit_distance  # m of GPS when the registration is refit (0: never)
-    gps_sigma_scale: float = 1.0  # the baselines' GPS sigma: the GPS model's stationary error times this
-    lever_arm: tuple[float, float, float] | None = None  # the GPS antenna in the camera frame (m)
-    uncertainty: bool = True  # keyframes.csv's sigma_h_m (6-8 ms per keyframe; changes no result)
-    damping: str = PipelineConfig.damping  # "warm": lambda from the previous fusion (beyond the paper)
-    gps_keyframes: str = PipelineConfig.gps_keyframes  # "window": the window's mean GPS (beyond the paper)
-    final: str = PipelineConfig.final  # "global": a constrained BA over the whole map at the end
-    gps_bias: str = PipelineConfig.gps_bias  # "markov": the global pass's GPS term with a Gauss-Markov bias
-    gps_bias_tau: float = PipelineConfig.gps_bias_tau  # s: its correlation time
-    final_weight_scale: float = PipelineConfig.final_weight_scale  # the global pass's beta or gamma times this
+    config: PipelineConfig = PipelineConfig()
+
+    def __post_init__(self) -> None:
+        roles = method(self.method).roles
+        if roles is not None:
+            self.config.check_method(self.method, roles)
+
+    @classmethod
+    def of(cls, method_name: str, **options: Any) -> "RunSpec":
+        """``RunSpec.of("iba", k=30, damping="warm")``."""
+        return cls(method_name, PipelineConfig(**options))
+
+    @classmethod
+    def from_label(cls, label: str, **options: Any) -> "RunSpec":
+        """The run of a study label: a method and options joined by "+" (``iba+warm+global+fw30``),
+        the tokens of ``PipelineConfig``'s options; ``options``: the other fields (k, seed)."""
+        name, *tokens = label.split("+")
+        roles = method(name).roles
+        config = PipelineConfig.from_tokens(tokens, ROLES if roles is None else roles, f"method {label!r}", **options)
+        return cls(name, config)
+
+    @property
+    def k(self) -> int:
+        return self.config.k
 
     @property
     def name(self) -> str:
-        """e.g. eba_k40; a non-default weight, registration or refit distance, GPS sigma is appended."""
-        weight = "" if self.weight_scale == 1.0 else f"_w{self.weight_scale:g}"
-        registration = "" if self.registration_distance == PipelineConfig.registration_distance \
-            else f"_r{self.registration_distance:g}"
-        refit = "" if self.refit_distance == PipelineConfig.refit_distance else f"_rf{self.refit_distance:g}"
-        sigma = "" if self.gps_sigma_scale == 1.0 else f"_s{self.gps_sigma_scale:g}"
-        lever = "" if self.lever_arm is None else "_la" + "_".join(f"{v:g}" for v in self.lever_arm)
-        damping = "" if self.damping == PipelineConfig.damping else f"_{self.damping}"
-        gps = "" if self.gps_keyframes == PipelineConfig.gps_keyframes else f"_{self.gps_keyframes}"
-        final = "" if self.final == PipelineConfig.final else f"_{self.final}"
-        bias = "" if self.gps_bias == PipelineConfig.gps_bias else f"_{self.gps_bias}"
-        if bias and self.gps_bias_tau != PipelineConfig.gps_bias_tau:
-            bias += f"_tau{self.gps_bias_tau:g}"
-        final_weight = "" if self.final_weight_scale == PipelineConfig.final_weight_scale \
-            else f"_fw{self.final_weight_scale:g}"
-        return (f"{self.method}_k{self.k}{weight}{registration}{refit}{sigma}{lever}{damping}{gps}{final}{bias}"
-                f"{final_weight}")
+        """The run's directory: ``<method>_k<k>`` and a token per non-default option, e.g.
+        ``iba_k40_warm_global_fw30``."""
+        return "_".join([f"{self.method}_k{self.k}", *self.config.name_tokens()])
+
+    @property
+    def label(self) -> str:
+        """The study label of this run's method and options (``iba+warm+global+fw30``)."""
+        return "+".join([self.method, *self.config.label_tokens()])
+
+    def to_dict(self) -> dict:
+        """The method and every option's value (summary.json's ``spec``, runs.csv's columns)."""
+        return {"method": self.method, **self.config.options()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "RunSpec":
+        options = dict(data)
+        name = options.pop("method")
+        if options.get("lever_arm") is not None:
+            options["lever_arm"] = tuple(options["lever_arm"])
+        return cls.of(name, **options)
 
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
-    calibration = scenario.calibration
-    config = PipelineConfig(k=spec.k, registration_distance=spec.registration_distance,
-                            refit_distance=spec.refit_distance,
-                            lever_arm=None if spec.lever_arm is None else tuple(spec.lever_arm),
-                            uncertainty=spec.uncertainty, damping=spec.damping, gps_keyframes=spec.gps_keyframes,
-                            final=spec.final, gps_bias=spec.gps_bias, gps_bias_tau=spec.gps_bias_tau,
-                            final_weight_scale=spec.final_weight_scale)
-    if spec.lever_arm is not None and spec.method not in ("sfm", *FUSION_METHODS):
-        raise InputError(f"--lever-arm is for the fusion pipeline (sfm, {', '.join(FUSION_METHODS)}), "
-                         f"not {spec.method}")
-    if spec.method == "sfm":
-        return FusionPipeline(calibration, None, config, seed=spec.seed)
-    if spec.method == "gps":
-        return GPSOnly()
-    if spec.method in FUSION_METHODS:
-        return FusionPipeline(calibration, make_strategy(spec.method, spec.weight_scale), config, seed=spec.seed)
-    sigma = BASELINE_GPS_SIGMA * spec.gps_sigma_scale
-    if spec.method == "isam2":
-        from baselines.isam2 import ISAM2Estimator
-
-        return ISAM2Estimator(calibration, sigma, config, seed=spec.seed)
-    if spec.method == "isam2-window":
-        from baselines.isam2 import FixedLagEstimator
-
-        return FixedLagEstimator(calibration, sigma, config, seed=spec.seed)
-    if spec.method == "ekf":
-        from baselines.ekf import EKFEstimator
-
-        return EKFEstimator(calibration, sigma, config, seed=spec.seed)
-    raise InputError(f"unknown method {spec.method!r}; choose one of {', '.join(METHODS)}")
+    return method(spec.method).factory(scenario.calibration, spec.config)
 
 
 def location_stats(err: np.ndarray) -> dict:
@@ -157,7 +136,7 @@ def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Pa
     rows["error_gps_m"], rows["error_gt_m"] = err_gps, err_gt
     seconds = rows["seconds"].to_numpy()
     summary = {
-        "run": spec.name, "spec": asdict(spec),
+        "run": spec.name, "spec": spec.to_dict(),
         "location_error_gps_m": location_stats(err_gps), "location_error_gt_m": location_stats(err_gt),
         "time_per_keyframe_s": {"median": float(np.median(seconds)), "mean": float(seconds.mean()),
                                  "max": float(seconds.max())},

@@ -25,7 +25,6 @@ import hashlib
 import json
 import logging
 import os
-import re
 import shutil
 import time
 from dataclasses import dataclass, field, replace
@@ -43,7 +42,8 @@ from fusion.sequence.sfm import SfMMap
 
 from .config import dataclass_from_dict, list_of, load_toml, read_results
 from .parallel import RunJob, Task, run_after
-from .runner import BASELINES, FUSION_METHODS, METHODS, RunSpec, atomic_write, read_map, versions
+from .methods import METHODS, method
+from .runner import RunSpec, atomic_write, read_map, versions
 
 log = logging.getLogger(__name__)
 
@@ -87,11 +87,11 @@ class StudyConfig:
         return config
 
     def validate(self, where: str = "study") -> None:
-        unknown = [m for m in self.methods if m.split("+")[0] not in METHODS]
-        if unknown:
-            raise InputError(f"{where}: unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
         for m in self.methods:
-            run_spec(m, self.k[0] if self.k else 40)
+            try:
+                run_spec(m, self.k[0] if self.k else 40)
+            except InputError as exc:
+                raise InputError(f"{where}: {exc}") from None
         missing = [d for d in self.drives if d not in self.drive]
         if missing:
             raise InputError(f"{where}: unknown drive(s) {missing}; known: {', '.join(sorted(self.drive))}")
@@ -153,35 +153,14 @@ def worlds(config: StudyConfig) -> list[World]:
     return [World(d, s) for s in range(1, config.seeds + 1) for d in config.drives]
 
 
-# the options a fusion method's label may carry: "eba+window+warm+global", "iba+global+markov" (beyond the paper);
-# and "fwS": the global pass's weight (beta or gamma) times S, "iba+warm+global+fw10"
-VARIANTS = {"window": {"gps_keyframes": "window"}, "warm": {"damping": "warm"}, "global": {"final": "global"},
-            "markov": {"gps_bias": "markov"}}
-FINAL_WEIGHT = re.compile(r"fw(\d+(?:\.\d+)?(?:e-?\d+)?)")
-
-
-def run_spec(label: str, k: int, **extra) -> RunSpec:
-    """The run of a method label: a method, or a fusion BA with options joined by "+" (``VARIANTS``).
-    The study needs no per-keyframe uncertainty (it changes no result and costs 6-8 ms per keyframe)."""
-    method, *options = label.split("+")
-    fields: dict = {}
-    for option in options:
-        weight = FINAL_WEIGHT.fullmatch(option)
-        if method not in FUSION_METHODS or not (option in VARIANTS or weight):
-            raise InputError(f"study: unknown method {label!r}; a fusion BA ({', '.join(FUSION_METHODS)}) may "
-                             f"carry +{' +'.join(VARIANTS)} +fwS (S: the global pass's weight scale)")
-        fields.update(VARIANTS[option] if option in VARIANTS else {"final_weight_scale": float(weight[1])})
-    for option, what in (("markov", "weights the GPS term"), ("fw", "scales the weight")):
-        if any(o.startswith(option) for o in options) and ("global" not in options or method not in ("uba", "iba")):
-            raise InputError(f"study: {label!r}: +{option} {what} of the global pass of uba or iba "
-                             f"(uba+global+{option}..., iba+warm+global+{option}...)")
-    if fields.get("final_weight_scale", 1.0) <= 0:
-        raise InputError(f"study: {label!r}: the global pass's weight scale must be > 0")
-    return RunSpec(method, k, uncertainty=False, **fields, **extra)
+def run_spec(label: str, k: int, **options) -> RunSpec:
+    """The run of a method label: a method and its options joined by "+" (``iba+warm+global+fw30``:
+    ``RunSpec.from_label``) at window size ``k``."""
+    return RunSpec.from_label(label, k=k, **options)
 
 
 def _is_fusion(label: str) -> bool:
-    return label.split("+")[0] in FUSION_METHODS
+    return method(label.split("+")[0]).is_fusion
 
 
 def specs(config: StudyConfig) -> list[tuple[str, RunSpec]]:
@@ -204,7 +183,7 @@ def sweep_specs(config: StudyConfig) -> list[tuple[World, RunSpec]]:
             continue
         for seed in range(1, config.sweep_seeds + 1):
             out += [(World(drive, seed), run_spec(m, config.k[0], gps_sigma_scale=s))
-                    for m in config.methods if m in BASELINES for s in config.sigma_sweep]
+                    for m in config.methods if method(m.split("+")[0]).is_baseline for s in config.sigma_sweep]
     return out
 
 
@@ -270,10 +249,10 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
         scenario = read_scenario(out / "worlds" / w.name)
         runs = {spec.name: out / "runs" / w.name / spec.name for _, spec in specs(config)}
         gps_m_gt = None
-        reference = runs.get(RunSpec("gps", config.k[0]).name)
+        reference = runs.get(RunSpec.of("gps", k=config.k[0]).name)
         if reference is not None:
             gps_m_gt = summaries[reference]["location_error_gt_m"]["mean"]
-        sfm_map = read_map(runs.get(RunSpec("sfm", config.k[0]).name))
+        sfm_map = read_map(runs.get(RunSpec.of("sfm", k=config.k[0]).name))
         for label, spec in specs(config):
             s = summaries[runs[spec.name]]
             g, t = s["location_error_gps_m"], s["location_error_gt_m"]
@@ -303,15 +282,16 @@ def sweep_rows(out: Path, sweep: list[tuple[World, RunSpec]], summaries: dict[Pa
     rows = []
     for w, spec in sweep:
         s = summaries[out / "runs" / w.name / spec.name]
-        rows.append({"drive": w.drive, "seed": w.seed, "method": spec.method, "sigma_scale": spec.gps_sigma_scale,
+        label = RunSpec(spec.method, replace(spec.config, gps_sigma_scale=1.0)).label  # the study's label
+        rows.append({"drive": w.drive, "seed": w.seed, "method": label, "sigma_scale": spec.config.gps_sigma_scale,
                      "m_gt": s["location_error_gt_m"]["mean"], "max_gt": s["location_error_gt_m"]["max"]})
     return pd.DataFrame(rows)
 
 
 def _window_ratio(runs: dict[str, Path], spec: RunSpec, keyframes: pd.DataFrame) -> float:
     """The paper's Table 2 ratio (RMS of the fusion window at fusion time over SfM's), fusion BAs."""
-    sfm = runs.get(RunSpec("sfm", spec.k).name)
-    if spec.method not in FUSION_METHODS or sfm is None:
+    sfm = runs.get(RunSpec.of("sfm", k=spec.k).name)
+    if not method(spec.method).is_fusion or sfm is None:
         return np.nan
     ratio = keyframes["rms_px"].to_numpy() / pd.read_csv(sfm / "keyframes.csv")["rms_px"].to_numpy()
     ratio = ratio[np.isfinite(ratio)]
@@ -469,7 +449,7 @@ def write_tables(out: Path, config: StudyConfig, rows: pd.DataFrame, sweep: pd.D
     sweep_summary = None
     if len(sweep):
         k = config.k[0]
-        main = rows[(rows.k == k) & rows.method.isin(BASELINES) & rows.drive.isin(config.sweep_drives)
+        main = rows[(rows.k == k) & rows.method.isin(sweep.method.unique()) & rows.drive.isin(config.sweep_drives)
                     & (rows.seed <= config.sweep_seeds)]
         sweep = pd.concat([sweep, main.assign(sigma_scale=1.0)[sweep.columns]], ignore_index=True)
         write_csv(out / "sigma_sweep.csv", sweep)

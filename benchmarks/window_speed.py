@@ -20,7 +20,7 @@ from factors import gps_factor
 from fusion import EBA, IBA, UBA, FusionProblem
 
 from . import program
-from .window import make_window
+from fusion.synthetic import make_window
 
 
 def median_time(fn, repeats: int) -> float:
@@ -39,12 +39,12 @@ def gtsam_uba_optimizer(problem, beta: float, iterations: int):
     for key, xyz in problem.gps.items():
         graph.add(gps_factor(key, xyz, beta))
     for key in problem.fixed:
-        graph.add(gtsam.NonlinearEqualityPose3(key, problem.x_star_values.atPose3(key)))
+        graph.add(gtsam.NonlinearEqualityPose3(key, problem.x_star.atPose3(key)))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(iterations)
     params.setlambdaInitial(1e-3)
     params.setDiagonalDamping(True)
-    values = problem.x_star_values
+    values = problem.x_star
 
     def run():
         return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> None:
         t = median_time(lambda: strategy.refine(problem), args.repeats)
         rows.append((strategy.name, t, result))
     if args.generic:
-        generic = FusionProblem(problem.graph, problem.x_star_values, problem.gps, problem.fixed, fast_path=False)
+        generic = FusionProblem(problem.graph, problem.x_star, problem.gps, problem.fixed, fast_path=False)
         for strategy in (UBA(), IBA(), EBA()):
             result = strategy.refine(generic)
             rows.append((strategy.name + " (generic)", median_time(lambda: strategy.refine(generic), args.repeats),

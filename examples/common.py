@@ -34,9 +34,9 @@ def fuse(title: str, graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, fix
     x_star = minimise(graph, start, fixed)
     problem = FusionProblem(graph, x_star, {key: np.zeros(3)}, fixed)
     if gps is None:
-        gps = problem.model.position(problem.x_star, key) + np.asarray(gps_offset)
+        gps = problem.position(key) + np.asarray(gps_offset)
     problem = FusionProblem(graph, x_star, {key: gps}, fixed)
-    path = "compiled fast path" if type(problem.model).__name__ == "ProjectionModel" else "GTSAM's linearisation"
+    path = "compiled fast path" if problem.fast_path else "GTSAM's linearisation"
     print(f"{title}: {graph.size()} factors, e(x*) = {problem.e_star:.4g} (whitened, squared), "
           f"||c(x*)|| = {np.linalg.norm(problem.c()):.3f} m ({path})")
     distances = {}

@@ -69,11 +69,11 @@ class ProjectionFactors:
     def __post_init__(self) -> None:
         m = len(self.pose_keys)
         if self.point_keys.shape != (m,) or self.measured.shape != (m, 2) or self.sigma.shape != (m,):
-            raise ValueError("ProjectionFactors arrays must have shapes (m,), (m,), (m, 2), (m,)")
+            raise _invalid("ProjectionFactors arrays must have shapes (m,), (m,), (m, 2), (m,)")
         if not np.all(np.isfinite(self.measured)) or not np.all(self.sigma > 0):
-            raise ValueError("ProjectionFactors need finite measurements and positive sigmas")
+            raise _invalid("ProjectionFactors need finite measurements and positive sigmas")
         if any(self.calibration.distortion):
-            raise ValueError("ProjectionFactors take undistorted pixels: pass calibration.undistorted")
+            raise _invalid("ProjectionFactors take undistorted pixels: pass calibration.undistorted")
 
     def __len__(self) -> int:
         return len(self.pose_keys)
@@ -143,6 +143,15 @@ class ProjectionFactors:
         if calibration is None:
             return None
         return cls(pose_keys, point_keys, measured, sigma, calibration)
+
+
+def _invalid(message: str) -> Exception:
+    """The library's error for bad factors (``fusion.errors.InvalidProblemError``, a FusionError).
+    Imported here, not at the top: ``fusion`` imports this module, and ``fusion.errors`` depends on
+    nothing."""
+    from fusion.errors import InvalidProblemError
+
+    return InvalidProblemError(message)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -11,10 +11,10 @@ docs/symbols.md maps the paper's symbols to names in the code.
 
 from .errors import FusionError, InputError, InvalidProblemError, SingularSystemError
 from .solver import (EBA, IBA, STRATEGIES, UBA, FusionOptimizer, FusionProblem, FusionResult, GaussMarkovGPS,
-                     IterationRecord, Strategy, make_strategy, minimise, refine)
+                     IterationRecord, Strategy, make_strategy, minimise)
 
 __all__ = [
     "EBA", "IBA", "UBA", "STRATEGIES", "FusionError", "FusionOptimizer", "FusionProblem", "FusionResult",
     "GaussMarkovGPS", "InputError", "InvalidProblemError", "IterationRecord", "SingularSystemError", "Strategy",
-    "make_strategy", "minimise", "refine",
+    "make_strategy", "minimise",
 ]

@@ -15,3 +15,7 @@ class SingularSystemError(FusionError, ArithmeticError):
 
 class InputError(FusionError, ValueError):
     """A user's file, directory or option is unusable; the message names it and the problem, in one line."""
+
+
+class MethodError(FusionError, RuntimeError):
+    """A method (an ``Estimator``) failed: non-finite positions, a smoother that cannot be rebuilt."""

@@ -9,7 +9,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from benchmarks.window import make_window  # noqa: E402
+from fusion.synthetic import make_window  # noqa: E402
 
 
 @pytest.fixture(scope="session")

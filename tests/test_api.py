@@ -17,9 +17,13 @@ def test_the_optimizer_iterates_to_what_refine_returns(small_window, strategy):
     seen = []
     optimizer = FusionOptimizer(problem, strategy, callback=seen.append)
     records = []
+    e_t = strategy.e_t_ratio * problem.e_star
     while (record := optimizer.iterate()) is not None:
         records.append(record)
-        assert problem.e(optimizer.values()) <= optimizer.result.e_t if optimizer.result else True
+        e = problem.e(optimizer.values())  # the current estimate is the one the record describes
+        assert e == pytest.approx(record.e, rel=1e-12)
+        if strategy.name != "uba":  # IBA and EBA keep e < e_t at every iterate; UBA checks at its end
+            assert e < e_t
     result, expected = optimizer.result, strategy.refine(problem)
     assert records == seen == list(result.trace) and optimizer.iterations() == len(records)
     assert result.e_final == expected.e_final and result.accepted == expected.accepted
@@ -32,7 +36,7 @@ def test_the_optimizer_iterates_to_what_refine_returns(small_window, strategy):
 def test_minimise_returns_x_star(small_window):
     """From a perturbed start, minimise comes back to the minimiser of e (e within 1e-6)."""
     problem = small_window.problem
-    start = gtsam.Values(problem.x_star_values)
+    start = gtsam.Values(problem.x_star)
     rng = np.random.default_rng(0)
     for k in small_window.camera_keys[len(problem.fixed):]:
         pose = start.atPose3(int(k))
@@ -74,7 +78,7 @@ def lever_problem(small_window, lever):
     i = list(small_window.camera_keys).index(np.uint64(key))
     truth = small_window.true_state
     gps = {key: truth.t[i] + truth.R[i] @ lever + np.array([0.5, -0.3, 0.0])}
-    return FusionProblem.from_model(p.model, p.x_star, gps, lever_arm=lever)
+    return p.with_gps(gps, lever_arm=lever)
 
 
 @pytest.mark.parametrize("strategy", ALL, ids=lambda s: s.name)
@@ -82,21 +86,21 @@ def test_a_lever_arm_moves_the_antenna_to_the_gps(small_window, strategy):
     lever = np.array([0.3, -1.2, 0.5])  # body (camera) frame: right, down, forward
     problem = lever_problem(small_window, lever)
     key = small_window.newest
-    antenna = problem.model.position(problem.x_star, key)
-    camera = problem.model.model.position(problem.x_star, key)
-    np.testing.assert_allclose(antenna, camera + problem.model.rotation(problem.x_star, key) @ lever, atol=1e-12)
+    antenna = problem.model.position(problem._x_star, key)
+    camera = problem.model.model.position(problem._x_star, key)
+    np.testing.assert_allclose(antenna, camera + problem.model.rotation(problem._x_star, key) @ lever, atol=1e-12)
     result = strategy.refine(problem)
     assert result.accepted and result.e_final < result.e_t
     assert result.gps_distance_final < 0.8 * result.gps_distance_star  # the antenna, not the camera centre
     if strategy.name == "eba":  # c(x) - alpha c(x*) = 0 after every E-iteration, as without a lever arm
         assert all(r.c_alpha_norm <= 1e-9 for r in result.trace if r.kind == "E" and r.accepted)
-        np.testing.assert_allclose(problem.c_of(result.x), result.alpha * problem.c(), atol=1e-9)
+        np.testing.assert_allclose(problem.c(result.values), result.alpha * problem.c(), atol=1e-9)
 
 
 def test_a_zero_lever_arm_changes_nothing(small_window):
     p = small_window.problem
     plain = EBA().refine(p)
-    zero = EBA().refine(FusionProblem.from_model(p.model, p.x_star, p.gps, lever_arm=np.zeros(3)))
+    zero = EBA().refine(p.with_gps(p.gps, lever_arm=np.zeros(3)))
     assert zero.e_final == pytest.approx(plain.e_final, rel=1e-12)
     np.testing.assert_allclose(zero.position(small_window.newest), plain.position(small_window.newest), atol=1e-12)
 
@@ -105,11 +109,11 @@ def test_a_zero_lever_arm_changes_nothing(small_window):
 def test_a_lever_arm_that_is_not_3_finite_numbers(small_window, lever):
     p = small_window.problem
     with pytest.raises(FusionError, match="lever arm must be 3 finite numbers"):
-        FusionProblem.from_model(p.model, p.x_star, p.gps, lever_arm=lever)
+        p.with_gps(p.gps, lever_arm=lever)
 
 
 def test_a_gps_key_without_a_position(small_window):
     p = small_window.problem
     point = int(small_window.point_keys[0])
     with pytest.raises(InvalidProblemError, match="not a variable with a position"):
-        FusionProblem(p.graph, p.x_star_values, {point: np.zeros(3)}, p.fixed)
+        FusionProblem(p.graph, p.x_star, {point: np.zeros(3)}, p.fixed)

@@ -65,18 +65,18 @@ def test_the_smoothers_find_every_inlier_view_of_a_new_point(perfect):
             break
         estimator.add_keyframe(kf)
     sfm = estimator.front.sfm
+    view = sfm.map
     checked = 0
     for k in (25, 39):
-        estimator.in_graph_points = set(range(0, len(sfm.points), 2))  # every other point "in the graph"
+        estimator.in_graph_points = set(range(0, len(view.points), 2))  # every other point "in the graph"
         tracks = estimator._tracks(k, first=0)
-        o = sfm.obs[k]
-        seen = set(o.point[(o.point >= 0) & o.inlier].tolist())
-        assert set(tracks) == seen - estimator.in_graph_points
+        assert set(tracks) == set(sfm.views(k).point.tolist()) - estimator.in_graph_points
         for p, (views, angle) in tracks.items():
-            expected = [(kk, int(i)) for kk in range(max(0, k - sfm.config.max_track_span + 1), k + 1)
-                        for i in np.flatnonzero((sfm.obs[kk].point == p) & sfm.obs[kk].inlier)]
-            assert views == expected
-            assert angle == triangulation_angle(sfm.points[p], sfm.t[views[0][0]], sfm.t[views[-1][0]])
+            expected = [(kk, uv) for kk in range(max(0, k - sfm.config.max_track_span + 1), k + 1)
+                        for q, uv in zip(sfm.views(kk).point, sfm.views(kk).uv) if q == p]
+            assert [kk for kk, _ in views] == [kk for kk, _ in expected]
+            np.testing.assert_array_equal([uv for _, uv in views], [uv for _, uv in expected])
+            assert angle == triangulation_angle(view.points[p], view.t[views[0][0]], view.t[views[-1][0]])
             checked += len(views) >= 2
     assert checked > 50
 

@@ -26,7 +26,7 @@ FAULTY_DRIVE = {
 def faulty_runs(tmp_path_factory):
     scenario = simulate(SimulationConfig.from_dict(FAULTY_DRIVE))
     out = tmp_path_factory.mktemp("faults")
-    return scenario, {m: (run(RunSpec(m), scenario, out / m)[0], out / m) for m in METHODS}
+    return scenario, {m: (run(RunSpec.of(m), scenario, out / m)[0], out / m) for m in METHODS}
 
 
 @pytest.mark.slow

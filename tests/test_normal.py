@@ -30,7 +30,7 @@ def flat(step):
 @pytest.fixture(scope="module")
 def system(small_window):
     problem = small_window.problem
-    lin = problem.model.linearize(problem.x_star)
+    lin = problem.model.linearize(problem._x_star)
     return problem, lin, dense(lin)
 
 
@@ -120,8 +120,8 @@ def test_the_banded_sparse_path_equals_the_dense_one(small_window, monkeypatch, 
 
     problem = small_window.problem
     if generic:
-        problem = FusionProblem(problem.graph, problem.x_star_values, problem.gps, problem.fixed, fast_path=False)
-    x = problem.x_star
+        problem = FusionProblem(problem.graph, problem.x_star, problem.gps, problem.fixed, fast_path=False)
+    x = problem._x_star
     dense_lin = problem.model.linearize(x)
     monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), 0))
     sparse_lin = problem.model.linearize(x)
@@ -161,13 +161,13 @@ def correlated(small_window):
     from fusion.solver.costs import GaussMarkovGPS
 
     base = small_window.problem
-    model, x = base.model, base.x_star
+    model, x = base.model, base._x_star
     keys = [int(k) for k in model.position_index if int(k) not in base.fixed]
     rng = np.random.default_rng(5)
     smooth = np.array([0.8, -0.5, 0.3])
     gps = {k: model.position(x, k) + smooth * (1.0 + 0.1 * i) + rng.normal(0.0, 0.1, 3) for i, k in enumerate(keys)}
     times = {k: 0.3 * i for i, k in enumerate(keys)}
-    return FusionProblem.from_model(model, x, gps, gps_error=GaussMarkovGPS(30.0), gps_times=times)
+    return base.with_gps(gps, gps_error=GaussMarkovGPS(30.0), gps_times=times)
 
 
 @pytest.mark.parametrize("path", ["dense", "banded"])
@@ -180,7 +180,7 @@ def test_the_iba_step_with_a_correlated_gps_equals_dense_solve(correlated, monke
 
     problem = correlated
     monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), 10**9 if path == "dense" else 0))
-    lin = problem.model.linearize(problem.x_star)
+    lin = problem.model.linearize(problem._x_star)
     assert lin.sparse == (path == "banded")
     H = _dense_sparse(lin) if lin.sparse else dense(lin)
     e, c = problem.e_star, problem.c()
@@ -219,7 +219,7 @@ def test_uba_and_iba_with_a_correlated_gps_keep_e_below_e_t_and_approach_the_gps
         result = strategy.refine(problem)
         assert result.accepted, result.reason
         assert result.e_final < result.e_t
-        assert distance.value(problem.c_of(result.x)) < 0.9 * distance.value(problem.c())
+        assert distance.value(problem.c(result.values)) < 0.9 * distance.value(problem.c())
 
 
 def test_plus_a_coupling_no_point_makes_grows_the_band(correlated, monkeypatch):
@@ -231,7 +231,7 @@ def test_plus_a_coupling_no_point_makes_grows_the_band(correlated, monkeypatch):
 
     problem = correlated
     monkeypatch.setattr(models, "DENSE_LIMIT", dict.fromkeys((1, 6), 0))
-    lin = problem.model.linearize(problem.x_star)
+    lin = problem.model.linearize(problem._x_star)
     first, last = problem.x1_index[:3], problem.x1_index[-3:]
     n = len(lin.g.reduced)
     a = 0.3 * np.abs(lin.U.diagonal()).max()  # a (e_f - e_l)(e_f - e_l)^T per coordinate: positive semi-definite
@@ -255,7 +255,8 @@ def test_the_point_elimination_equals_the_dense_schur_complement():
     and with a V_p that is invertible but not positive definite (the scalar fallback inside a span)."""
     import scipy.sparse as sp
 
-    from fusion.solver.normal import _DGEMM, _DSYRK, KERNELS, NormalEquations
+    from fusion.solver.kernels import DGEMM, DSYRK, KERNELS
+    from fusion.solver.normal import NormalEquations
 
     rng = np.random.default_rng(3)
     n_cams, tracks = 7, [(0, 3), (0, 3), (2, 4), (2, 4), (2, 4), (5, 7), (1, 2), (0, 7)]
@@ -276,7 +277,7 @@ def test_the_point_elimination_equals_the_dense_schur_complement():
     bc, bp = rng.standard_normal((6 * n_cams, 2)), rng.standard_normal((len(cams), 3, 2))
     b = lin.blocks
     S, r, V_inv, ok = KERNELS[6][0](U, d_red, lin.W_blocks, b.row, b.point_ptr, V, d_pts, bc, bp,
-                                    span_ptr, span_points, others, _DSYRK, _DGEMM)
+                                    span_ptr, span_points, others, DSYRK, DGEMM)
     assert ok
     V_damped_inv = np.linalg.inv(V + d_pts[:, :, None] * np.eye(3))
     Vd = sp.block_diag(list(V_damped_inv)).toarray()

@@ -23,7 +23,7 @@ def drive():
 @pytest.fixture(scope="module")
 def runs(drive, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
-    return {m: (run(RunSpec(m, k=30), drive, out / m)[0], out / m) for m in METHODS}
+    return {m: (run(RunSpec.of(m, k=30), drive, out / m)[0], out / m) for m in METHODS}
 
 
 def test_registration_recovers_a_known_similarity():
@@ -78,14 +78,14 @@ def test_registration_is_refit_once_the_gps_has_moved_far_enough(drive, tmp_path
 
     gps = gps_at_keyframes(drive).xyz
     travelled = np.linalg.norm(gps[:, :2] - gps[0, :2], axis=1)
-    summary, _ = run(RunSpec("sfm", k=30), drive, tmp_path / "refit")
+    summary, _ = run(RunSpec.of("sfm", k=30), drive, tmp_path / "refit")
     registered, refit = summary["registrations"]
     assert registered["event"] == "registered" and refit["event"] == "refit"
     assert registered["keyframe"] == int(np.flatnonzero(travelled > 10.0)[0])
     assert refit["keyframe"] == int(np.flatnonzero(travelled > 50.0)[0])
     assert refit["gps_positions"] == refit["keyframe"] + 1 - registered["t0"]
     assert abs(refit["scale"] - 1.0) < 0.5 and abs(refit["heading_deg"]) < 30.0
-    never, _ = run(RunSpec("sfm", k=30, refit_distance=0.0), drive, tmp_path / "never")
+    never, _ = run(RunSpec.of("sfm", k=30, refit_distance=0.0), drive, tmp_path / "never")
     assert never["run"] == "sfm_k30_rf0"
     assert [r["event"] for r in never["registrations"]] == ["registered"]
     saved = json.loads((tmp_path / "refit" / "summary.json").read_text())
@@ -93,7 +93,7 @@ def test_registration_is_refit_once_the_gps_has_moved_far_enough(drive, tmp_path
 
 
 def test_a_run_that_never_registers_says_so(drive, tmp_path, caplog):
-    summary, _ = run(RunSpec("eba", k=30, registration_distance=5000.0), drive, tmp_path / "never")
+    summary, _ = run(RunSpec.of("eba", k=30, registration_distance=5000.0), drive, tmp_path / "never")
     assert summary["registrations"] == [] and "fused" not in summary["statuses"]
     assert any("never registered" in r.getMessage() for r in caplog.records if r.levelname == "WARNING")
 
@@ -119,7 +119,7 @@ def _sfm(drive):
 
 def _sfm_window(drive):
     """The SfM's window over keyframes 20-29 (10-29 observing)."""
-    return _sfm(drive).window(np.arange(20, 30), np.arange(10, 30))
+    return _sfm(drive).window(29, 10, observers=20)
 
 
 def test_local_ba_never_increases_e(drive):
@@ -144,12 +144,12 @@ def test_a_map_window_holds_exactly_the_inlier_views_of_its_points(drive):
 
     sfm = _sfm(drive)
     free, observers = np.arange(20, 30), np.arange(10, 30)
-    window = sfm.window(free, observers)
-    points = sorted({int(p) for k in free for p, ok in zip(sfm.obs[k].point, sfm.obs[k].inlier)
-                     if p >= 0 and ok and sfm.alive[p]})
+    window = sfm.window(29, 10, observers=20)
+    np.testing.assert_array_equal(window.free, free)
+    alive = sfm.map.alive
+    points = sorted({int(p) for k in free for p in sfm.views(k).point if alive[p]})
     wanted = set(points)
-    views = [(k, p, uv) for k in observers for p, ok, uv in zip(sfm.obs[k].point, sfm.obs[k].inlier, sfm.obs[k].uv)
-             if ok and p in wanted]
+    views = [(k, p, uv) for k in observers for p, uv in zip(sfm.views(k).point, sfm.views(k).uv) if p in wanted]
     np.testing.assert_array_equal(window.points, points)
     np.testing.assert_array_equal(window.factors.pose_keys, [X(k) for k, _, _ in views])
     np.testing.assert_array_equal(window.factors.point_keys, [L(p) for _, p, _ in views])
@@ -185,18 +185,19 @@ def test_observations_of_points_drawn_into_a_camera_become_outliers(drive):
     from gtsam.symbol_shorthand import L, X
 
     sfm = _sfm(drive)
-    free, camera = np.flatnonzero(sfm.posed[:30]), 29  # the whole map: every point seen twice at least
-    plain = sfm.window(free, free)
+    camera = 29
+    plain = sfm.map_window()  # the whole map: every point seen twice at least
+    np.testing.assert_array_equal(plain.free, np.flatnonzero(sfm.map.posed))
     keys, n_obs = np.unique(plain.factors.point_keys, return_counts=True)
     seen = dict(zip(keys.tolist(), n_obs.tolist()))
     in_camera = set(plain.factors.point_keys[plain.factors.pose_keys == X(camera)].tolist())
     twice = next(p for p in plain.points if seen[L(int(p))] == 2 and L(int(p)) in in_camera)
     often = next(p for p in plain.points if seen[L(int(p))] >= 4 and L(int(p)) in in_camera)
     for p in (twice, often):  # drawn to 1 cm before the camera (unregistered: keyframes 0.3 apart)
-        sfm.set_point(p, sfm.t[camera] + sfm.R[camera][:, 2] * 0.01)
-    dropped = sfm.drop_near_observations(free, 0.5)
-    near = sfm.window(free, free)
-    assert twice not in near.points and often in near.points and not sfm.alive[twice]
+        sfm.set_points(np.array([p]), (sfm.map.t[camera] + sfm.map.R[camera][:, 2] * 0.01)[None])
+    dropped = sfm.drop_near_observations(0.5)
+    near = sfm.map_window()
+    assert twice not in near.points and often in near.points and not sfm.map.alive[twice]
     state, cam, q = near.state, near.model.obs_camera, near.model.obs_point
     depth = np.einsum("nji,nj->ni", state.R[cam], state.points[q] - state.t[cam])[:, 2]
     assert depth.min() > 0.5
@@ -256,7 +257,7 @@ def test_warm_damping_is_the_papers_until_a_fusion_hands_on_its_lambda(drive, ru
     """--damping warm (beyond the paper) changes no report up to and including the first fusion (it
     has no previous lambda to start from: the paper's 1e-3), to the bit; the later ones start from the
     last accepted lambda (test_warm_damping_starts_from_the_last_accepted_lambda)."""
-    run(RunSpec("iba", k=30, damping="warm"), drive, tmp_path / "warm")
+    run(RunSpec.of("iba", k=30, damping="warm"), drive, tmp_path / "warm")
     paper = pd.read_csv(runs["iba"][1] / "keyframes.csv")
     warm = pd.read_csv(tmp_path / "warm" / "keyframes.csv")
     first = int(np.flatnonzero(paper["status"] == "fused")[0])
@@ -277,7 +278,7 @@ def test_eba_statuses_and_alpha(runs):
 def test_registration_waits_for_the_chosen_gps_distance(drive, runs, tmp_path):
     """t1 of the registration (Sec. 5.1) is the first keyframe whose GPS is farther than
     ``registration_distance`` from the first one; fusion starts there."""
-    far, _ = run(RunSpec("eba", k=30, registration_distance=40.0), drive, tmp_path / "far")
+    far, _ = run(RunSpec.of("eba", k=30, registration_distance=40.0), drive, tmp_path / "far")
     assert far["run"] == "eba_k30_r40"
     from fusion.sequence.run import gps_at_keyframes
 

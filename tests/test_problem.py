@@ -11,7 +11,7 @@ from fusion import FusionError, FusionProblem, InvalidProblemError
 @pytest.fixture(scope="module")
 def parts(small_window):
     p = small_window.problem
-    return p.graph, p.x_star_values, p.gps, p.fixed
+    return p.graph, p.x_star, p.gps, p.fixed
 
 
 def test_e_and_c(parts, small_window):

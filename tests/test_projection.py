@@ -11,9 +11,9 @@ from fusion.solver.models import ProjectionModel
 def test_residuals_and_jacobians_equal_gtsam(small_window):
     problem = small_window.problem
     model = problem.model
-    values = problem.x_star_values
+    values = problem.x_star
     graph = problem.graph
-    E, Jc, Jp = model.factors.linearize(problem.x_star.R, problem.x_star.t, problem.x_star.points,
+    E, Jc, Jp = model.factors.linearize(problem._x_star.R, problem._x_star.t, problem._x_star.points,
                                         model.obs_camera, model.obs_point)
     for i in range(0, graph.size(), 7):
         factor = graph.at(i)
@@ -27,7 +27,7 @@ def test_residuals_and_jacobians_equal_gtsam(small_window):
 
 def test_error_is_twice_gtsam_graph_error(small_window):
     problem = small_window.problem
-    assert problem.e() == pytest.approx(2.0 * problem.graph.error(problem.x_star_values), rel=1e-12)
+    assert problem.e() == pytest.approx(2.0 * problem.graph.error(problem.x_star), rel=1e-12)
 
 
 def test_point_behind_camera_matches_gtsam_cheirality():

@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 
 from factors import Calibration
+from fusion import FusionError
 from fusion.sequence.geodesy import clean_fixes, interpolate_positions
-from fusion.sequence.pipeline import FusionPipeline, GPSGate, PipelineConfig
+from fusion.sequence import FusionPipeline, PipelineConfig
+from fusion.sequence.gate import Divergence, GPSGate
 
 GATE = dict(threshold=15.0, interval=1.0, max_age=10.0, patience=5)
 
@@ -53,14 +55,15 @@ def test_gate_believes_again_after_patience_or_a_long_gap():
 
 
 def test_divergence_needs_distance_for_the_whole_time():
-    pipeline = FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), None,
-                              PipelineConfig(divergence_distance=30.0, divergence_time=10.0))
-    assert not pipeline._diverged(0.0, 31.0)
-    assert not pipeline._diverged(9.9, 50.0)
-    assert not pipeline._diverged(10.5, 20.0)  # back within 30 m: the clock restarts
-    assert not pipeline._diverged(11.0, 35.0)
-    assert not pipeline._diverged(20.9, 35.0)
-    assert pipeline._diverged(21.1, 35.0)
+    diverged = Divergence.from_config(PipelineConfig(divergence_distance=30.0, divergence_time=10.0))
+    assert not diverged(0.0, 31.0)
+    assert not diverged(9.9, 50.0)
+    assert not diverged(10.5, 20.0)  # back within 30 m: the clock restarts
+    assert not diverged(11.0, 35.0)
+    assert not diverged(20.9, 35.0)
+    assert diverged(21.1, 35.0)
+    diverged.reset()  # a rebuilt map: the clock starts again
+    assert not diverged(21.2, 35.0)
 
 
 def test_interpolation_is_exact_on_a_straight_motion_and_refuses_gaps_and_the_outside():
@@ -100,40 +103,55 @@ def test_warm_damping_starts_from_the_last_accepted_lambda():
     paper = FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig())
     paper._lambda = 1e-4
     assert paper._strategy() == EBA()
-    with pytest.raises(Exception, match="damping must be"):
-        FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig(damping="hot"))
+    with pytest.raises(FusionError, match="--damping must be one of 'paper', 'warm', got 'hot'"):
+        PipelineConfig(damping="hot")
 
 
-def test_gps_bias_markov_is_for_the_global_pass_of_uba_and_iba():
-    """'markov' weights the GPS term of the global pass (many GPS keys in time); anywhere else it
-    would change nothing, so it is refused with a one-line error."""
-    from fusion import EBA, IBA
-    from fusion.errors import FusionError
-
-    camera = Calibration(400.0, 400.0, 320.0, 176.0)
-    FusionPipeline(camera, IBA(), PipelineConfig(final="global", gps_bias="markov"))
-    for strategy, config in ((IBA(), PipelineConfig(gps_bias="markov")),
-                             (EBA(), PipelineConfig(final="global", gps_bias="markov"))):
-        with pytest.raises(FusionError, match="gps_bias 'markov'"):
-            FusionPipeline(camera, strategy, config)
-    with pytest.raises(FusionError, match="gps_bias must be"):
-        FusionPipeline(camera, IBA(), PipelineConfig(final="global", gps_bias="random"))
-    with pytest.raises(FusionError, match="gps_bias_tau must be > 0"):
-        FusionPipeline(camera, IBA(), PipelineConfig(final="global", gps_bias="markov", gps_bias_tau=0.0))
-
-
-def test_final_weight_scale_is_for_the_global_pass_of_uba_and_iba():
-    """The global pass's weight scale changes nothing elsewhere: refused with a one-line error."""
+def test_each_option_is_checked_where_it_is_declared():
+    """PipelineConfig checks every option's value, the options an option needs, and which method
+    takes which: each a one-line FusionError naming the flag."""
     from fusion import EBA, IBA, UBA
-    from fusion.errors import FusionError
 
     camera = Calibration(400.0, 400.0, 320.0, 176.0)
     for strategy in (UBA(), IBA()):
         FusionPipeline(camera, strategy, PipelineConfig(final="global", final_weight_scale=10.0))
-    for strategy, config in ((IBA(), PipelineConfig(final_weight_scale=10.0)),
-                             (EBA(), PipelineConfig(final="global", final_weight_scale=10.0))):
-        with pytest.raises(FusionError, match="final_weight_scale scales the weight of the global pass"):
-            FusionPipeline(camera, strategy, config)
+        FusionPipeline(camera, strategy, PipelineConfig(final="global", gps_bias="markov"))
+    with pytest.raises(FusionError, match="--final-weight-scale needs --final global"):
+        PipelineConfig(final_weight_scale=10.0)
+    with pytest.raises(FusionError, match="--gps-bias-tau needs --gps-bias markov"):
+        PipelineConfig(gps_bias_tau=20.0)
+    with pytest.raises(FusionError, match="--final-weight-scale is an option of uba and iba, not of eba"):
+        FusionPipeline(camera, EBA(), PipelineConfig(final="global", final_weight_scale=10.0))
+    with pytest.raises(FusionError, match="--damping is an option of the fusion BAs"):
+        FusionPipeline(camera, None, PipelineConfig(damping="warm"))
+    with pytest.raises(FusionError, match="--gps-bias must be one of 'none', 'markov', got 'random'"):
+        PipelineConfig(gps_bias="random")
     for bad in (0.0, -1.0, float("nan"), float("inf")):
-        with pytest.raises(FusionError, match="final_weight_scale must be a positive number"):
-            FusionPipeline(camera, IBA(), PipelineConfig(final="global", final_weight_scale=bad))
+        with pytest.raises(FusionError, match="--final-weight-scale must be"):
+            PipelineConfig(final="global", final_weight_scale=bad)
+    with pytest.raises(FusionError, match="--k must be >= 2, got 1"):
+        PipelineConfig(k=1)
+    with pytest.raises(FusionError, match="--k must be an integer"):
+        PipelineConfig(k=40.5)
+    with pytest.raises(FusionError, match="--lever-arm must be 3 finite numbers"):
+        PipelineConfig(lever_arm=(1.0, float("nan"), 0.0))
+
+
+def test_option_tokens_name_runs_and_labels_both_ways():
+    """A run's name and a study label are generated from the options, and a label reads back to
+    the same options; a token no option of the method has is refused."""
+    from fusion.sequence.config import label_vocabulary
+
+    config = PipelineConfig(weight_scale=0.5, lever_arm=(0.1, -1.0, 2.0), damping="warm", final="global",
+                            final_weight_scale=30.0)
+    tokens = config.name_tokens()
+    assert tokens == ["w0.5", "la0.1_-1_2", "warm", "global", "fw30"]
+    roles = {"pipeline", "fusion", "weighted"}
+    assert PipelineConfig.from_tokens(tokens, roles, "test") == config
+    assert "markov" in label_vocabulary(roles) and "warm" not in label_vocabulary({"baseline"})
+    with pytest.raises(FusionError, match=r"unknown option \+warm"):
+        PipelineConfig.from_tokens(["warm"], {"baseline"}, "test")
+    with pytest.raises(FusionError, match=r"unknown option \+hot"):
+        PipelineConfig.from_tokens(["hot"], roles, "test")
+
+

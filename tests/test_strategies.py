@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from factors import gps_factor
-from fusion import EBA, IBA, UBA, FusionProblem, refine
+from fusion import EBA, IBA, UBA, FusionError, FusionProblem, make_strategy
+from fusion.solver.models import GraphModel, ProjectionModel
 from fusion.solver.strategies import STRATEGIES
 
 ALL = [UBA(), IBA(), EBA()]
@@ -18,7 +19,7 @@ def test_e_t_equal_to_e_star_returns_x_star(window, strategy):
     """Sec. 5.1: with e_t = e(x*) the fusion result equals the SfM result (GPS ignored)."""
     result = dataclasses.replace(strategy, e_t_ratio=1.0).refine(window.problem)
     assert not result.accepted
-    assert result.x is window.problem.x_star
+    assert result.values.equals(window.problem.x_star, 0.0)
     assert result.e_final == window.problem.e_star
 
 
@@ -45,7 +46,7 @@ def test_iba_keeps_e_below_e_t_at_every_accepted_step(window):
 @pytest.mark.parametrize("gps_offset", [3.0, 12.0])
 def test_eba_alpha_and_constraint(gps_offset):
     """alpha in [0, 1], non-increasing; c(x) - alpha c(x*) = 0 after every E-iteration; e < e_t."""
-    from benchmarks.window import make_window
+    from fusion.synthetic import make_window
 
     problem = make_window(np.random.default_rng(5), k=20, matches=300, gps_offset=gps_offset).problem
     result = EBA(max_iterations=8).refine(problem)
@@ -57,12 +58,12 @@ def test_eba_alpha_and_constraint(gps_offset):
     assert all(r.c_alpha_norm <= 1e-9 for r in e_iterations)
     assert all(r.e < result.e_t for r in result.trace)
     assert result.alpha == alphas[-1]
-    np.testing.assert_allclose(problem.c_of(result.x), result.alpha * problem.c(), atol=1e-9)
+    np.testing.assert_allclose(problem.c(result.values), result.alpha * problem.c(), atol=1e-9)
 
 
 def with_gps_offset(problem, offset):
     gps = {k: v + offset for k, v in problem.gps.items()}
-    return FusionProblem.from_model(problem.model, problem.x_star, gps)
+    return problem.with_gps(gps)
 
 
 def test_uba_output_discarded_above_e_t(window):
@@ -70,7 +71,7 @@ def test_uba_output_discarded_above_e_t(window):
     problem = with_gps_offset(window.problem, np.array([40.0, 0.0, 0.0]))
     result = UBA(beta_scale=10.0, max_iterations=10).refine(problem)
     assert not result.accepted
-    assert result.x is problem.x_star
+    assert result.values.equals(problem.x_star, 0.0)
     assert "e_t" in result.reason
     assert any(r.accepted for r in result.trace)  # UBA did move; its output was discarded
 
@@ -84,12 +85,12 @@ def test_uba_converges_to_gtsam_levenberg_marquardt(small_window):
     graph = problem.graph.clone()
     graph.add(gps_factor(key, xyz, result.beta))
     for k in problem.fixed:
-        graph.add(gtsam.NonlinearEqualityPose3(k, problem.x_star_values.atPose3(k)))
+        graph.add(gtsam.NonlinearEqualityPose3(k, problem.x_star.atPose3(k)))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(200)
     params.setRelativeErrorTol(1e-15)
     params.setAbsoluteErrorTol(1e-15)
-    expected = gtsam.LevenbergMarquardtOptimizer(graph, problem.x_star_values, params).optimize()
+    expected = gtsam.LevenbergMarquardtOptimizer(graph, problem.x_star, params).optimize()
     ours = result.values
     for k in small_window.camera_keys:
         np.testing.assert_allclose(ours.atPose3(int(k)).translation(), expected.atPose3(int(k)).translation(),
@@ -101,12 +102,12 @@ def test_uba_converges_to_gtsam_levenberg_marquardt(small_window):
 def test_generic_gtsam_path_equals_fast_path(small_window):
     """The same problem through GTSAM's own linearisation (generic path) gives the same result."""
     fast = small_window.problem
-    assert type(FusionProblem(fast.graph, fast.x_star_values, fast.gps, fast.fixed).model).__name__ == \
-        "ProjectionModel"  # the graph is recognised...
-    generic = FusionProblem(fast.graph, fast.x_star_values, fast.gps, fast.fixed, fast_path=False)  # ...or not
-    assert type(generic.model).__name__ == "GraphModel"
+    assert isinstance(FusionProblem(fast.graph, fast.x_star, fast.gps, fast.fixed).model,
+                      ProjectionModel)  # the graph is recognised...
+    generic = FusionProblem(fast.graph, fast.x_star, fast.gps, fast.fixed, fast_path=False)  # ...or not
+    assert isinstance(generic.model, GraphModel)
     for name in STRATEGIES:
-        a, b = refine(fast, name), refine(generic, name)
+        a, b = make_strategy(name).refine(fast), make_strategy(name).refine(generic)
         assert a.accepted == b.accepted and a.iterations == b.iterations
         assert a.e_final == pytest.approx(b.e_final, rel=1e-9)
         key = int(small_window.newest)
@@ -118,23 +119,23 @@ def test_user_graph_with_other_factor_types(small_window):
     base = small_window.problem
     graph = base.graph.clone()
     first, second = (int(k) for k in small_window.camera_keys[-2:])
-    rel = base.x_star_values.atPose3(first).between(base.x_star_values.atPose3(second))
+    rel = base.x_star.atPose3(first).between(base.x_star.atPose3(second))
     graph.add(gtsam.BetweenFactorPose3(first, second, rel, gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
-    problem = FusionProblem(graph, base.x_star_values, base.gps, base.fixed)
-    assert type(problem.model).__name__ == "GraphModel"
+    problem = FusionProblem(graph, base.x_star, base.gps, base.fixed)
+    assert isinstance(problem.model, GraphModel)
     for name in STRATEGIES:
-        result = refine(problem, name)
+        result = make_strategy(name).refine(problem)
         assert result.accepted and result.e_final < result.e_t
         assert result.gps_distance_final < result.gps_distance_star
 
 
 def test_several_gps_keys():
-    from benchmarks.window import make_window
+    from fusion.synthetic import make_window
 
     problem = make_window(np.random.default_rng(3), k=20, matches=300, gps_keys=3).problem
     assert len(problem.x1_index) == 9
     for name in STRATEGIES:
-        result = refine(problem, name)
+        result = make_strategy(name).refine(problem)
         assert result.accepted and result.e_final < result.e_t
         assert result.gps_distance_final < 0.5 * result.gps_distance_star
 
@@ -145,17 +146,17 @@ def test_eq21_predicts_the_increase_of_e(window):
     problem = window.problem
     delta1 = 0.05 * np.array([1.0, -0.5, 0.2])  # 5 cm
     predicted = problem.predicted_increase(delta1)
-    moved = problem.model.retract(problem.x_star, problem.minimising_step(delta1))
+    moved = problem.model.retract(problem._x_star, problem.minimising_step(delta1))
     increase = problem.model.error(moved) - problem.e_star
     assert predicted > 0
     assert increase == pytest.approx(predicted, rel=0.05)
 
 
-def test_refine_by_name_passes_parameters(window):
-    result = refine(window.problem, "EBA", max_iterations=2)
+def test_make_strategy_by_name_passes_parameters(window):
+    result = make_strategy("EBA", max_iterations=2).refine(window.problem)
     assert result.strategy == "eba" and result.iterations <= 2
-    with pytest.raises(ValueError, match="unknown strategy"):
-        refine(window.problem, "sqp")
+    with pytest.raises(FusionError, match="unknown strategy"):
+        make_strategy("sqp")
 
 
 def test_make_strategy_scales_the_weight_of_eq22():
@@ -164,7 +165,7 @@ def test_make_strategy_scales_the_weight_of_eq22():
     assert make_strategy("uba", 2.0) == UBA(beta_scale=2.0)
     assert make_strategy("iba", 0.5) == IBA(gamma_scale=0.5)
     assert make_strategy("eba") == EBA()
-    with pytest.raises(ValueError, match="no weight"):
+    with pytest.raises(FusionError, match="no weight"):
         make_strategy("eba", 2.0)
 
 
@@ -172,7 +173,7 @@ def test_eba_solving_each_tried_alpha_equals_eq19(monkeypatch):
     """With many GPS keys EBA solves each tried alpha on its own instead of Eq. 19's 1 + 3 n columns:
     the same iterations, the same result (to 1e-9)."""
     import fusion.solver.strategies as strategies
-    from benchmarks.window import make_window
+    from fusion.synthetic import make_window
 
     problem = make_window(np.random.default_rng(3), k=20, matches=300, gps_keys=3).problem
     together = EBA(max_iterations=6).refine(problem)
@@ -180,4 +181,4 @@ def test_eba_solving_each_tried_alpha_equals_eq19(monkeypatch):
     each = EBA(max_iterations=6).refine(problem)
     assert [(r.kind, r.accepted) for r in each.trace] == [(r.kind, r.accepted) for r in together.trace]
     assert each.alpha == together.alpha and each.e_final == pytest.approx(together.e_final, rel=1e-9)
-    np.testing.assert_allclose(problem.c_of(each.x), problem.c_of(together.x), atol=1e-9)
+    np.testing.assert_allclose(problem.c(each.values), problem.c(together.values), atol=1e-9)

@@ -81,8 +81,15 @@ def test_the_study_writes_its_tables(tiny_study):
     assert set(summary.drive) == {"tiny", "all"}
     paired = pd.read_csv(out / "paired.csv")
     assert set(paired.verdict) <= {"better", "worse", "no difference"}
-    assert (out / "worlds" / "tiny-s1" / "scenario.json").exists()
-    assert (out / "runs" / "tiny-s2" / "eba_k15" / "summary.json").exists()
+    # the world every method read, and a run's own summary, are the rows' sources
+    from benchmarks.runner import measurements_hash
+    from fusion.sequence import read_scenario
+
+    world = read_scenario(out / "worlds" / "tiny-s1")
+    assert rows[rows.seed == 1].measurements_hash.unique().tolist() == [measurements_hash(world)]
+    run = json.loads((out / "runs" / "tiny-s2" / "eba_k15" / "summary.json").read_text())
+    eba_k15 = rows[(rows.seed == 2) & (rows.method == "eba") & (rows.k == 15)]
+    assert run["location_error_gt_m"]["mean"] == pytest.approx(eba_k15.m_gt.item(), rel=1e-5)
 
 
 @pytest.mark.slow
@@ -138,12 +145,12 @@ def test_resuming_redoes_nothing_and_an_interruption_loses_nothing(tiny_study):
 @pytest.mark.parametrize("argv, message", [
     (["--drives", "moon"], "unknown drive"),
     (["--methods", "sqp"], "unknown method"),
-    (["--methods", "eba+global+markov"], "+markov weights the GPS term"),
-    (["--methods", "iba+markov"], "+markov weights the GPS term"),
-    (["--methods", "eba+global+fw10"], "+fw scales the weight"),
-    (["--methods", "iba+warm+fw10"], "+fw scales the weight"),
-    (["--methods", "iba+global+fw0"], "weight scale must be > 0"),
-    (["--methods", "iba+global+fwx"], "unknown method"),
+    (["--methods", "eba+global+markov"], "unknown option +markov"),
+    (["--methods", "iba+markov"], "--gps-bias needs --final global"),
+    (["--methods", "eba+global+fw10"], "unknown option +fw10"),
+    (["--methods", "iba+warm+fw10"], "--final-weight-scale needs --final global"),
+    (["--methods", "iba+global+fw0"], "--final-weight-scale must be > 0"),
+    (["--methods", "iba+global+fwx"], "unknown option +fwx"),
     (["--seeds", "0"], "--seeds must be at least 1"),
     (["--k", "forty"], "--k"),
     (["--config", "/nonexistent/study.toml"], "no such config file"),
@@ -158,10 +165,10 @@ def test_a_method_label_carries_its_options():
     from benchmarks.study import run_spec
 
     spec = run_spec("iba+warm+global+fw10", 40)
-    assert (spec.damping, spec.final, spec.final_weight_scale) == ("warm", "global", 10.0)
+    assert (spec.config.damping, spec.config.final, spec.config.final_weight_scale) == ("warm", "global", 10.0)
     assert spec.name == "iba_k40_warm_global_fw10"
     assert run_spec("uba+global+markov+fw0.5", 30).name == "uba_k30_global_markov_fw0.5"
-    assert run_spec("iba+global", 40).final_weight_scale == 1.0
+    assert run_spec("iba+global", 40).config.final_weight_scale == 1.0
 
 
 def test_an_unreadable_study_config(tmp_path, capsys):
@@ -232,7 +239,7 @@ def test_runs_start_the_longest_first_and_keep_their_order_within_a_rank(tmp_pat
     from benchmarks.runner import RunSpec
 
     methods = ["gps", "sfm", "eba", "uba", "isam2", "ekf", "iba", "isam2-window"]
-    runs = [RunJob(RunSpec(m), tmp_path, tmp_path / m) for m in methods]
+    runs = [RunJob(RunSpec.of(m), tmp_path, tmp_path / m) for m in methods]
     assert [r.spec.method for r in longest_first(runs)] == [
         "isam2-window", "isam2", "eba", "uba", "iba", "gps", "sfm", "ekf"]
 

@@ -14,6 +14,8 @@ from functools import cached_property
 import numpy as np
 from pyproj import Transformer
 
+from ..errors import InputError
+
 
 @dataclass(frozen=True)
 class LocalFrame:
@@ -61,7 +63,7 @@ def interpolate_positions(t_fix: np.ndarray, xyz_fix: np.ndarray, t_query: np.nd
     if len(t_fix) < 2:
         return out
     if np.any(np.diff(t_fix) <= 0):
-        raise ValueError("GPS fix times must be strictly increasing")
+        raise InputError("GPS fix times must be strictly increasing")
     i = np.searchsorted(t_fix, t_query, side="right")
     inside = (i > 0) & (i < len(t_fix)) | (t_query == t_fix[-1])
     i = np.clip(i, 1, len(t_fix) - 1)

@@ -8,12 +8,15 @@ both coordinate systems (SfM and GPS) and a similarity transformation is estimat
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import FusionError
+
+log = logging.getLogger(__name__)
 
 
 class RegistrationError(FusionError):
@@ -100,3 +103,95 @@ def fit_heading_scale(sfm_centres: np.ndarray, gps: np.ndarray, with_scale: bool
     scale = np.hypot(cross, dot) / spread if with_scale else 1.0
     R = Rotation.from_euler("z", yaw).as_matrix()
     return Similarity(float(scale), R, b.mean(0) - scale * R @ a.mean(0))
+
+
+class Registration:
+    """The current map in the GPS frame (Sec. 5.1), kept by the pipeline and the baselines' front end.
+
+    ``try_register`` registers the map at t1, the first keyframe whose GPS is more than
+    ``registration_distance`` from that of t0 (the map's first posed keyframe with a fix).
+    ``refit`` re-fits heading, scale and position to every GPS position since t0 once the GPS is
+    ``refit_distance`` from t0 (0: never). ``restart`` forgets the registration after the map was
+    lost: the new map, whose keyframes and points start at ``segment``, is registered again.
+    ``events`` records each registration and refit (summary.json)."""
+
+    def __init__(self, registration_distance: float, refit_distance: float):
+        self.registration_distance, self.refit_distance = registration_distance, refit_distance
+        self.similarity: Similarity | None = None  # SfM frame -> GPS frame, None until registered
+        self.segment = (0, 0)  # first keyframe and first point of the map being registered
+        self.events: list[dict] = []
+        self._t0: int | None = None  # t0 of the registration, until it is refit
+
+    @property
+    def registered(self) -> bool:
+        return self.similarity is not None
+
+    @property
+    def awaiting_refit(self) -> bool:
+        return self._t0 is not None
+
+    def try_register(self, sfm, gps: list[np.ndarray | None], j: int) -> bool:
+        """Register the map at keyframe j if the GPS has moved far enough; True if it did."""
+        first, _ = self.segment
+        posed = sfm.map.posed
+        have = [i for i, g in enumerate(gps) if g is not None and posed[i] and i >= first]
+        if not have:
+            return False
+        t0 = have[0]
+        far = [i for i in have if np.linalg.norm(gps[i][:2] - gps[t0][:2]) > self.registration_distance]
+        if not far:
+            return False
+        t1 = far[0]
+        span = np.arange(t0, t1 + 1)
+        span = span[posed[span]]
+        try:
+            similarity = register(sfm.map.t[span], sfm.map.R[span], np.array([gps[t0], gps[t1]])[[0] * (len(span) - 1) + [1]])
+        except RegistrationError as exc:
+            log.warning("registration postponed: %s", exc)
+            return False
+        sfm.apply_similarity(similarity, *self.segment)
+        self.similarity = similarity
+        self._t0 = t0 if self.refit_distance > 0 else None
+        self.events.append({"event": "registered", "keyframe": j, "t0": t0, "t1": t1, "scale": similarity.scale})
+        times = sfm.map.times
+        log.info("registered at keyframe %d (t0 = %.2f s, t1 = %.2f s): scale %.3f", j, times[t0], times[t1],
+                 similarity.scale)
+        return True
+
+    def refit(self, sfm, gps: list[np.ndarray | None], j: int, gated: set[int]) -> bool:
+        """Once the GPS is ``refit_distance`` from t0, heading, scale and position of the map are
+        re-fitted to every GPS position since t0 that the gate accepted (the vertical is kept);
+        True if it was (the caller's offsets to the GPS were in the old frame).
+
+        The paper's t1 (GPS "greater than 10 meters" away) gives a registration whose heading and
+        scale are off by the GPS error over ~10 m: a low-cost GPS moves 1.3-4.6 m per axis in 2-6 s
+        (the real phone GPS of comma2k19), i.e. 10-25 degrees over 10 m. The local fusion, whose
+        older keyframes are fixed, needs hundreds of keyframes to bend such an error away; one
+        similarity (no change to any reprojection error) removes it at once. The paper names this
+        as future work ("improvement to initialize the visual reconstruction in the GPS
+        coordinate system", Sec. 6)."""
+        t0 = self._t0
+        if gps[j] is None or np.linalg.norm(gps[j][:2] - gps[t0][:2]) <= self.refit_distance:
+            return False
+        posed = sfm.map.posed
+        span = [i for i in range(t0, j + 1) if gps[i] is not None and posed[i] and i not in gated]
+        try:
+            refit = fit_heading_scale(sfm.map.t[span], np.array([gps[i] for i in span]))
+        except RegistrationError as exc:
+            log.warning("registration not refit: %s", exc)
+            return False
+        sfm.apply_similarity(refit, *self.segment)
+        self.similarity = refit.after(self.similarity)
+        self._t0 = None
+        heading = float(np.degrees(np.arctan2(refit.R[1, 0], refit.R[0, 0])))
+        self.events.append({"event": "refit", "keyframe": j, "gps_positions": len(span), "heading_deg": heading,
+                            "scale": refit.scale})
+        log.info("keyframe %d: registration refit over %d GPS positions: heading %+.2f deg, scale x %.3f", j,
+                 len(span), heading, refit.scale)
+        return True
+
+    def restart(self, segment: tuple[int, int]) -> None:
+        """The map was lost: the new one, from keyframe ``segment[0]`` and point ``segment[1]`` on, is
+        registered again."""
+        self.similarity, self._t0 = None, None
+        self.segment = segment

@@ -19,9 +19,9 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
-from ..errors import InputError
+from ..errors import InputError, MethodError
 from .geodesy import clean_fixes, interpolate_positions
-from .pipeline import Estimator, Keyframe, KeyframeReport, KeyframeStatus
+from .estimator import Estimator, Keyframe, KeyframeReport, KeyframeStatus
 from .scenario import Scenario
 from .sfm import SfMMap
 from .trajectory import R_BODY_CAMERA, Trajectory, from_positions
@@ -150,17 +150,20 @@ def run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[i
             progress(kf.index + 1)
         if should_stop is not None and should_stop():
             raise KeyboardInterrupt
-    estimator.finish()
+    finish = getattr(estimator, "finish", None)
+    if finish is not None:
+        finish()
     wall = time.perf_counter() - t0
-    if estimator.name != "gps" and not estimator.registrations:
+    registrations = list(getattr(estimator, "registrations", []))
+    if estimator.name != "gps" and not registrations:
         log.warning("%s: the GPS never got far enough from its first fix: the map was never registered in "
                     "the GPS frame, nothing was fused and the positions are in the SfM's own frame", estimator.name)
     positions = estimator.positions()
     if not np.all(np.isfinite(positions)):  # never returned: a bug, reported as such
         bad = np.flatnonzero(~np.isfinite(positions).all(1))[:5]
-        raise RuntimeError(f"{estimator.name}: non-finite positions at keyframes {bad}")
+        raise MethodError(f"{estimator.name}: non-finite positions at keyframes {bad}")
     times = scenario.measurements.keyframe_time
-    rotations = estimator.rotations()
+    rotations = getattr(estimator, "rotations", lambda: None)()
     body = from_positions(times, positions).rotations if rotations is None else \
         Rotation.from_matrix(rotations @ R_BODY_CAMERA.T)
     extra = {}
@@ -168,5 +171,6 @@ def run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[i
         extra["update_seconds"] = list(estimator.update_seconds)
     if getattr(estimator, "final_pass", None) is not None:  # what a final pass did (optional)
         extra["final_pass"] = estimator.final_pass
+    final_map = getattr(estimator, "final_map", lambda: None)()
     return SequenceResult(estimator.name, Trajectory(times, positions, body), rotations, gps, reports,
-                          estimator.registrations, wall, estimator.final_map(), extra)
+                          registrations, wall, final_map, extra)

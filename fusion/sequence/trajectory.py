@@ -34,11 +34,11 @@ class Trajectory:
     def __post_init__(self) -> None:
         n = len(self.t)
         if self.positions.shape != (n, 3) or len(self.rotations) != n:
-            raise ValueError("trajectory arrays must have matching lengths")
+            raise InputError("trajectory arrays must have matching lengths")
         if n and (not np.all(np.isfinite(self.t)) or not np.all(np.isfinite(self.positions))):
-            raise ValueError("trajectory has non-finite times or positions")
+            raise InputError("trajectory has non-finite times or positions")
         if n > 1 and np.any(np.diff(self.t) <= 0):
-            raise ValueError("trajectory times must be strictly increasing")
+            raise InputError("trajectory times must be strictly increasing")
 
     def __len__(self) -> int:
         return len(self.t)
@@ -60,7 +60,7 @@ class Trajectory:
         """Poses at times ``t`` (inside the span): positions linear, rotations by slerp."""
         t = np.asarray(t, float)
         if len(t) and (t.min() < self.t[0] - 1e-9 or t.max() > self.t[-1] + 1e-9):
-            raise ValueError("interpolation outside the trajectory's time span")
+            raise InputError("interpolation outside the trajectory's time span")
         t = np.clip(t, self.t[0], self.t[-1])
         positions = np.column_stack([np.interp(t, self.t, self.positions[:, i]) for i in range(3)])
         return Trajectory(t, positions, Slerp(self.t, self.rotations)(t))

@@ -10,7 +10,7 @@ from .costs import GaussMarkovGPS
 from .lm import bundle_adjust, levenberg_marquardt
 from .optimizer import FusionOptimizer, minimise
 from .problem import FusionProblem, FusionResult, IterationRecord
-from .strategies import EBA, IBA, STRATEGIES, UBA, Strategy, make_strategy, refine
+from .strategies import EBA, IBA, STRATEGIES, UBA, Strategy, make_strategy
 
 __all__ = ["EBA", "IBA", "STRATEGIES", "UBA", "FusionOptimizer", "FusionProblem", "FusionResult", "GaussMarkovGPS",
-           "IterationRecord", "Strategy", "bundle_adjust", "levenberg_marquardt", "make_strategy", "minimise", "refine"]
+           "IterationRecord", "Strategy", "bundle_adjust", "levenberg_marquardt", "make_strategy", "minimise"]

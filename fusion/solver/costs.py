@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..errors import InvalidProblemError
+
 
 @dataclass(frozen=True)
 class GaussMarkovGPS:
@@ -36,7 +38,7 @@ class GaussMarkovGPS:
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.tau) and self.tau > 0):
-            raise ValueError(f"the GPS bias correlation time must be > 0 s, got {self.tau!r}")
+            raise InvalidProblemError(f"the GPS bias correlation time must be > 0 s, got {self.tau!r}")
 
     def precision(self, times: np.ndarray) -> sp.csr_matrix:
         """Q over c stacked per key (3 per key, keys in the order of ``times``, which must differ)."""
@@ -44,7 +46,7 @@ class GaussMarkovGPS:
         order = np.argsort(times, kind="stable")
         dt = np.diff(times[order])
         if not np.all(np.isfinite(times)) or np.any(dt <= 0):
-            raise ValueError("the GPS keys' times must be finite and all different")
+            raise InvalidProblemError("the GPS keys' times must be finite and all different")
         phi = np.exp(-dt / self.tau)
         scale = 1.0 / np.sqrt(1.0 - phi**2)
         n = len(times)

@@ -33,7 +33,7 @@ class FusionOptimizer:
         self.verbosity, self.callback = verbosity, callback
         self.records: list[IterationRecord] = []
         self.result: FusionResult | None = None
-        self._x = problem.x_star
+        self._x = problem._x_star
         self._loop = strategy.iterations(problem)
 
     def iterate(self) -> IterationRecord | None:
@@ -43,7 +43,7 @@ class FusionOptimizer:
             record, self._x = next(self._loop)
         except StopIteration as stop:
             self.result = stop.value
-            self._x = self.result.x
+            self._x = self.result._state
             return None
         self.records.append(record)
         if self.verbosity >= 1:

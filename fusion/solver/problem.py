@@ -52,48 +52,35 @@ class FusionProblem:
     """Image factors ``graph`` (e(x) = 2 * graph.error(x)), their minimiser ``x_star`` (x*),
     ``gps = {pose key: world position}`` (x1_gps) and the ``fixed`` keys (gauge, not unknowns).
 
-    ``x_star`` holds x* as the residual model represents it (``gtsam.Values`` on the generic path,
-    arrays on the compiled fast path); ``x_star_values`` is always a ``gtsam.Values``."""
+    ``lever_arm``: the GPS antenna in the body frame of the GPS-keyed variables (m); the GPS then
+    measures t + R l (``models.LeverArmModel``). ``fast_path=False`` keeps GTSAM's generic
+    linearisation even for a graph the compiled path could take (cross-checks). ``gps_error``: a GPS
+    error correlated in time (beyond the paper), with ``gps_times`` = {GPS key: time (s)}; UBA's and
+    IBA's GPS term is then c^T Q c (``gps_precision``) instead of ||c||^2."""
 
     def __init__(
         self,
-        graph: gtsam.NonlinearFactorGraph,
-        x_star: gtsam.Values,
+        graph: gtsam.NonlinearFactorGraph | None,
+        x_star: gtsam.Values | None,
         gps: Mapping[int, np.ndarray],
         fixed: frozenset[int] | set[int] = frozenset(),
         lever_arm: np.ndarray | None = None,
         fast_path: bool = True,
         gps_error: GaussMarkovGPS | None = None,
         gps_times: Mapping[int, float] | None = None,
+        *,
+        _arrays: tuple[ResidualModel, State, float | None] | None = None,
     ) -> None:
-        """``lever_arm``: the GPS antenna in the body frame of the GPS-keyed variables (m); the GPS
-        then measures t + R l (``models.LeverArmModel``). ``fast_path=False`` keeps GTSAM's generic
-        linearisation even for a graph the compiled path could take (cross-checks).
-        ``gps_error``: a GPS error correlated in time (beyond the paper), with ``gps_times`` = {GPS key:
-        time (s)}; UBA's and IBA's GPS term is then c^T Q c (``gps_precision``) instead of ||c||^2."""
-        fixed = frozenset(int(k) for k in fixed)
-        model, state = residual_model(graph, x_star, fixed, fast_path)
-        self._setup(model, state, gps, fixed, lever_arm, gps_error, gps_times)
-        self.__dict__["graph"] = graph
-        self.__dict__["x_star_values"] = x_star
-
-    @classmethod
-    def from_model(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
-                   lever_arm: np.ndarray | None = None, gps_error: GaussMarkovGPS | None = None,
-                   gps_times: Mapping[int, float] | None = None, e_star: float | None = None) -> "FusionProblem":
-        """The same problem over arrays: a ``ProjectionModel`` (which holds the fixed keys) and x* as
-        a ``ProjectionState``; no GTSAM object is built (``graph`` and ``x_star_values`` on demand).
-        This is how the sequence pipeline builds one problem per keyframe; ``e_star``: e(x*), if the
-        caller has it (the local BA that gave x* does)."""
-        if len(model.factors) == 0:
-            raise InvalidProblemError("no image factors: e(x) needs at least one")
-        problem = cls.__new__(cls)
-        problem._setup(model, x_star, gps, model.fixed, lever_arm, gps_error, gps_times, e_star)
-        return problem
-
-    def _setup(self, model: ResidualModel, x_star: State, gps: Mapping[int, np.ndarray], fixed: frozenset[int],
-               lever_arm: np.ndarray | None, gps_error: GaussMarkovGPS | None = None,
-               gps_times: Mapping[int, float] | None = None, e_star: float | None = None) -> None:
+        if _arrays is None:  # a user's graph: the compiled path if it reproduces GTSAM's e, else GTSAM's
+            fixed = frozenset(int(k) for k in fixed)
+            model, state = residual_model(graph, x_star, fixed, fast_path)
+            e_star = None
+        else:  # ``_from_arrays``: the model and x* as arrays; the GTSAM objects are built when asked for
+            model, state, e_star = _arrays
+            fixed = model.fixed
+            if isinstance(model, ProjectionModel) and len(model.factors) == 0:
+                raise InvalidProblemError("no image factors: e(x) needs at least one")
+        self._graph, self._x_star_values = graph, x_star
         if not gps:
             raise InvalidProblemError("no GPS position given")
         self.gps = {}
@@ -116,11 +103,12 @@ class FusionProblem:
             if lever.shape != (3,) or not np.all(np.isfinite(lever)):
                 raise InvalidProblemError(f"the lever arm must be 3 finite numbers (m, body frame), got {lever_arm!r}")
             model = LeverArmModel(model, lever, set(self.gps))
-        self.model, self.x_star, self.fixed = model, x_star, fixed
+        # package-internal: the model of e and x* as it represents it (arrays on the compiled path)
+        self.model, self._x_star, self.fixed = model, state, fixed
         self.lever_arm = None if lever_arm is None else model.lever_arm
         for k in self.gps:
             name = gtsam.DefaultKeyFormatter(k)
-            if not np.all(np.isfinite(model.position(x_star, k))):
+            if not np.all(np.isfinite(model.position(state, k))):
                 raise InvalidProblemError(f"position of {name} in x* is not finite")
         self.x1_index = np.concatenate([model.position_index[k] for k in self.gps])
         self.x1_gps = np.concatenate(list(self.gps.values()))
@@ -133,26 +121,61 @@ class FusionProblem:
                 self.gps_precision = gps_error.precision(np.array([float(gps_times[k]) for k in self.gps]))
             except ValueError as exc:
                 raise InvalidProblemError(str(exc)) from exc
-        self.e_star = model.error(x_star) if e_star is None else float(e_star)
+        self.e_star = model.error(state) if e_star is None else float(e_star)
         if not np.isfinite(self.e_star):
             raise InvalidProblemError("e(x*) is not finite (NaN values?)")
         if self.e_star <= 0.0:
             raise InvalidProblemError("e(x*) = 0: e_t and the weights of Eq. 22 are relative to e(x*)")
 
-    @cached_property
-    def graph(self) -> gtsam.NonlinearFactorGraph:
-        return self.model.factors.to_graph()
+    @classmethod
+    def _from_arrays(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
+                     lever_arm: np.ndarray | None = None, gps_error: GaussMarkovGPS | None = None,
+                     gps_times: Mapping[int, float] | None = None, e_star: float | None = None) -> "FusionProblem":
+        """The same problem over arrays: a ``ProjectionModel`` (which holds the fixed keys) and x* as
+        a ``ProjectionState``; no GTSAM object is built (``graph`` and ``x_star`` on demand). How the
+        sequence pipeline builds one problem per keyframe (package-internal); ``e_star``: e(x*), if
+        the caller has it (the local BA that gave x* does)."""
+        return cls(None, None, gps, lever_arm=lever_arm, gps_error=gps_error, gps_times=gps_times,
+                   _arrays=(model, x_star, e_star))
 
-    @cached_property
-    def x_star_values(self) -> gtsam.Values:
-        return self.model.to_values(self.x_star)
+    def with_gps(self, gps: Mapping[int, np.ndarray], lever_arm: np.ndarray | None = None,
+                 gps_error: GaussMarkovGPS | None = None, gps_times: Mapping[int, float] | None = None) -> "FusionProblem":
+        """The same image factors and x*, other GPS positions (and lever arm, GPS error model)."""
+        model = self.model.model if isinstance(self.model, LeverArmModel) else self.model
+        return FusionProblem(self._graph, self._x_star_values, gps, lever_arm=lever_arm, gps_error=gps_error,
+                             gps_times=gps_times, _arrays=(model, self._x_star, self.e_star))
+
+    @property
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        if self._graph is None:
+            self._graph = self.model.factors.to_graph()
+        return self._graph
+
+    @property
+    def x_star(self) -> gtsam.Values:
+        """x*, the minimiser of e the strategies start from."""
+        if self._x_star_values is None:
+            self._x_star_values = self.model.to_values(self._x_star)
+        return self._x_star_values
+
+    @property
+    def fast_path(self) -> bool:
+        """Whether e is evaluated by the compiled projection factors (else by GTSAM's linearisation)."""
+        inner = self.model.model if isinstance(self.model, LeverArmModel) else self.model
+        return isinstance(inner, ProjectionModel)
+
+    def position(self, key: int, values: gtsam.Values | None = None) -> np.ndarray:
+        """The world position of variable ``key`` (a pose's, a camera's or a NavState's; with a lever
+        arm, a GPS key's antenna) at x* or at ``values``."""
+        return np.array(self.model.position(self._state_of(values), int(key)))
 
     # --- the paper's e and c ----------------------------------------------------------------------
     def _state_of(self, values: gtsam.Values | None) -> State:
         if values is None:
-            return self.x_star
-        if isinstance(self.model, ProjectionModel) and isinstance(values, gtsam.Values):
-            return self.model.state_from_values(values)
+            return self._x_star
+        inner = self.model.model if isinstance(self.model, LeverArmModel) else self.model
+        if isinstance(inner, ProjectionModel) and isinstance(values, gtsam.Values):
+            return inner.state_from_values(values)
         return values
 
     def e(self, values: gtsam.Values | None = None) -> float:
@@ -169,7 +192,7 @@ class FusionProblem:
     # --- Sec. 4.3: why a large k makes fusion easier ------------------------------------------------
     def minimising_step(self, delta1: np.ndarray) -> Step:
         """Delta = (Delta_1, -H2^-1 H21 Delta_1): the best x2 correction for a move Delta_1 of x1 (Eq. 21)."""
-        lin = self.model.linearize(self.x_star)
+        lin = self.model.linearize(self._x_star)
         delta1 = np.asarray(delta1, float).reshape(len(self.x1_index))
         rhs = -sum((lin.column(int(i)) * d for i, d in zip(self.x1_index, delta1)), Step.zeros_like(lin.g))
         step = lin.solve(Step.zeros_like(lin.g), rhs, frozen=self.x1_index)
@@ -180,7 +203,7 @@ class FusionProblem:
         """Eq. 20-21: e rises by 0.5 Delta_1^T (H1 - H12 H2^-1 H21) Delta_1 = 0.5 sigma^2 Delta_1^T C1^-1 Delta_1
         when x1 moves by Delta_1 and x2 follows (H = 2 J^T J at x*, a small Delta_1)."""
         step = self.minimising_step(delta1)
-        lin = self.model.linearize(self.x_star)
+        lin = self.model.linearize(self._x_star)
         return 0.5 * step.dot(lin.times(step))
 
 
@@ -199,11 +222,10 @@ class IterationRecord:
 
 @dataclass(frozen=True)
 class FusionResult:
-    """What a strategy returns: ``x`` (the model's representation; ``values`` as ``gtsam.Values``) is
-    x* itself unless ``accepted``."""
+    """What a strategy returns: ``values`` is x* itself unless ``accepted``."""
 
     strategy: str
-    x: State = field(repr=False)
+    _state: State = field(repr=False)  # package-internal: x as the model represents it
     e_star: float  # e(x*)
     e_final: float  # e(x) of the returned x
     e_t: float  # the threshold e_t
@@ -220,17 +242,19 @@ class FusionResult:
 
     @cached_property
     def values(self) -> gtsam.Values:
-        return self._model.to_values(self.x)
+        """The result as ``gtsam.Values`` (x* itself unless ``accepted``)."""
+        return self._model.to_values(self._state)
 
     def position(self, key: int) -> np.ndarray:
-        return np.array(self._model.position(self.x, key))
+        """The world position of GPS key ``key`` (its antenna, with a lever arm)."""
+        return np.array(self._model.position(self._state, key))
 
     def covariance(self, key: int) -> np.ndarray:
         """The marginal covariance of variable ``key`` at the result under the image error: the
         inverse of the Gauss-Newton information J^T J of the whitened residuals (= 2 H^-1), the fixed
         keys constant; 6 x 6 for a pose in the project's chart (rotation, then world translation),
         3 x 3 for a point, the variable's own dimension otherwise."""
-        return marginal_covariance(self._model, self.x, key)
+        return marginal_covariance(self._model, self._state, key)
 
 
 def marginal_covariance(model: ResidualModel, x: State, key: int) -> np.ndarray:

@@ -20,7 +20,7 @@ from typing import ClassVar
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import SingularSystemError
+from ..errors import InputError, SingularSystemError
 from .costs import Barrier, PositionConstraint, SquaredGPSDistance
 from .lm import SLOW_CONVERGENCE, lm_iterations, run_to_end
 from .models import State
@@ -52,9 +52,9 @@ class Strategy:
 
     def __post_init__(self) -> None:
         if not self.e_t_ratio >= 1.0:
-            raise ValueError(f"e_t_ratio must be >= 1 (e_t >= e(x*)), got {self.e_t_ratio}")
+            raise InputError(f"e_t_ratio must be >= 1 (e_t >= e(x*)), got {self.e_t_ratio}")
         if self.max_iterations < 0 or self.lambda_init <= 0 or self.lambda_factor <= 1:
-            raise ValueError("need max_iterations >= 0, lambda_init > 0 and lambda_factor > 1")
+            raise InputError("need max_iterations >= 0, lambda_init > 0 and lambda_factor > 1")
 
     def refine(self, problem: FusionProblem) -> FusionResult:
         """The fusion BA from x* to its end (``FusionOptimizer`` runs it one iteration at a time)."""
@@ -77,7 +77,7 @@ def _unchanged(name: str, problem: FusionProblem, e_t: float, reason: str, itera
                trace: list[IterationRecord] = (), **weights: float | None) -> FusionResult:
     d = float(np.linalg.norm(problem.c()))
     return FusionResult(
-        strategy=name, x=problem.x_star, e_star=problem.e_star, e_final=problem.e_star, e_t=e_t,
+        strategy=name, _state=problem._x_star, e_star=problem.e_star, e_final=problem.e_star, e_t=e_t,
         gps_distance_star=d, gps_distance_final=d, iterations=iterations, accepted=False,
         reason=reason, trace=tuple(trace), _model=problem.model, **weights,
     )
@@ -86,7 +86,7 @@ def _unchanged(name: str, problem: FusionProblem, e_t: float, reason: str, itera
 def _accepted(name: str, problem: FusionProblem, x: State, e: float, e_t: float, iterations: int,
               trace: list[IterationRecord], **extra: float | None) -> FusionResult:
     return FusionResult(
-        strategy=name, x=x, e_star=problem.e_star, e_final=e, e_t=e_t,
+        strategy=name, _state=x, e_star=problem.e_star, e_final=e, e_t=e_t,
         gps_distance_star=float(np.linalg.norm(problem.c())),
         gps_distance_final=float(np.linalg.norm(problem.c_of(x))),
         iterations=iterations, accepted=True, trace=tuple(trace), _model=problem.model, **extra,
@@ -138,7 +138,7 @@ class UBA(Strategy):
             return _coupled(problem, lin, gps, 1.0).solve(damping, -(lin.g + _on_x1(problem, lin, gps.gradient(c))))
 
         x, e, iterations, trace = yield from lm_iterations(
-            problem.model, problem.x_star, problem.c_of, cost, step,
+            problem.model, problem._x_star, problem.c_of, cost, step,
             self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease, e_start=problem.e_star)
         if not any(r.accepted for r in trace):
             return _unchanged(self.name, problem, e_t, "no step decreased e_U", iterations, trace, beta=gps.weight)
@@ -172,7 +172,7 @@ class IBA(Strategy):
             return iba_step(problem, lin, barrier, lam, e, c, distance)
 
         x, e, iterations, trace = yield from lm_iterations(
-            problem.model, problem.x_star, problem.c_of, cost, step,
+            problem.model, problem._x_star, problem.c_of, cost, step,
             self.max_iterations, self.lambda_init, self.lambda_factor, self.min_decrease, e_start=problem.e_star)
         if not any(r.accepted for r in trace):
             return _unchanged(self.name, problem, e_t, "no step decreased e_I within e < e_t", iterations, trace,
@@ -218,7 +218,7 @@ def eba_iterations(problem: FusionProblem, e_t: float, max_iterations: int, lamb
                    lambda_factor: float, tries: int, min_decrease: float = SLOW_CONVERGENCE) -> Iterations:
     """The EBA listing of Sec. 4.2; yields (record, x) after every E- or U-iteration."""
     model, x1 = problem.model, problem.x1_index
-    x = problem.x_star
+    x = problem._x_star
     err = problem.e_star  # err = e(x)
     constraint = PositionConstraint(problem.c())  # c* = c(x)
     lin = None  # UpdateD = 1
@@ -325,16 +325,12 @@ def make_strategy(name: str, weight_scale: float = 1.0, **params: float | int) -
     try:
         cls = STRATEGIES[name.lower()]
     except KeyError:
-        raise ValueError(f"unknown strategy {name!r}; choose one of {sorted(STRATEGIES)}") from None
+        raise InputError(f"unknown strategy {name!r}; choose one of {sorted(STRATEGIES)}") from None
     if weight_scale != 1.0:
         if cls.weight_parameter is None:
-            raise ValueError(f"{cls.name} has no weight to scale (weight_scale={weight_scale:g})")
+            raise InputError(f"{cls.name} has no weight to scale (weight_scale={weight_scale:g})")
         if cls.weight_parameter in params:
-            raise ValueError(f"give weight_scale or {cls.weight_parameter}, not both")
+            raise InputError(f"give weight_scale or {cls.weight_parameter}, not both")
         params[cls.weight_parameter] = weight_scale
     return cls(**params)
 
-
-def refine(problem: FusionProblem, strategy: str, **params: float | int) -> FusionResult:
-    """``refine(problem, "eba", max_iterations=4)``: the named strategy with the given parameters."""
-    return make_strategy(strategy, **params).refine(problem)

@@ -1,5 +1,6 @@
-"""A synthetic local-BA window like the paper's (Sec. 5.2): the fixture of the fusion tests and of
-``benchmarks.window_speed``.
+"""A synthetic local-BA window like the paper's (Sec. 5.2), with its ground truth: the fixture of the
+fusion tests, the examples and the speed benchmarks (``benchmarks.window_speed``), in the manner of
+GTSAM's ``SFMdata``.
 
 A forward-looking 640x352 camera drives along a straight street between building facades; about
 600 point matches between consecutive keyframes, tracks of at most 5 views (Sec. 4.3), 1 px noise.
@@ -15,12 +16,9 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 
 from factors.projection import Calibration, ProjectionFactors
-from fusion import FusionProblem
-from fusion.sequence.sfm import MAX_TRACK_VIEWS, triangulation_angle
-from fusion.solver import bundle_adjust
-from fusion.solver.models import ProjectionModel, ProjectionState
-
-from .datasets import split_tracks
+from .sequence.sfm import MAX_TRACK_VIEWS, split_tracks, triangulation_angle
+from .solver import FusionProblem, bundle_adjust
+from .solver.models import ProjectionModel, ProjectionState
 
 CAMERA = Calibration(fx=350.0, fy=350.0, cx=320.0, cy=176.0)
 WIDTH, HEIGHT = 640, 352
@@ -135,5 +133,5 @@ def make_window(
     heading = rng.uniform(0, 2 * np.pi)
     offset = gps_offset * np.array([np.cos(heading), np.sin(heading), 0.0])
     gps = {int(camera_keys[c]): centers[c] + offset for c in range(n - gps_keys, n)}
-    problem = FusionProblem.from_model(model, x_star, gps)
+    problem = FusionProblem._from_arrays(model, x_star, gps)
     return SyntheticWindow(problem, truth, camera_keys, track_keys)
