@@ -78,9 +78,8 @@ def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
 
 # The order runs start in: the longest first (longest-processing-time scheduling), so that the last
 # runs to start are short ones and no core idles at the end while a long one finishes. Ranks by
-# method, from measured wall times: on the quick drive (286 keyframes) the fixed-lag smoother 39 s,
-# a fusion BA 11-12 s, iSAM2 10 s, the SfM alone 3 s; iSAM2 over the whole map grows faster than
-# the drive (the 4 km drive: iSAM2 first, then the fusion BAs, then the EKF, the SfM and the GPS).
+# method, from the measured wall times of a study (docs/facts.md): the fixed-lag smoother, then
+# iSAM2 (over the whole map it grows faster than the drive), the fusion BAs, the rest.
 START_RANK = {"isam2-window": 0, "isam2": 1, **{m: 2 for m in FUSION_METHODS}}
 
 

@@ -84,7 +84,7 @@ class ReproduceConfig:
 def plan(config: ReproduceConfig) -> list[RunSpec]:
     """The runs of Tables 1-4: every method at the first k; fusion methods and sfm (the image-error
     reference of Table 2) at every k; the weight sweep at the first k. The tables need no per-keyframe
-    uncertainty (it changes no result and costs 6-8 ms per keyframe)."""
+    uncertainty (it changes no result)."""
     k_main = config.k[0]
     specs = [config.spec(m, k_main) for m in config.methods]
     for k in config.k[1:]:

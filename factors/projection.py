@@ -1,9 +1,9 @@
 """Pinhole reprojection factors as arrays: GTSAM's ``GenericProjectionFactorCal3_S2``, vectorised.
 
-One LM iteration over 24k Python-side factors would cost seconds (docs/facts.md), and GTSAM's own
-``linearize`` + ``sparseJacobian_`` + scatter costs ~50 ms per window. Vectorised numpy still makes
-~50 passes over the observations (~30 ms at k = 40); the loops below, compiled by numba, make one
-(~2 ms), and accumulate the normal equations in the same pass. ``tests/test_projection.py`` checks that residuals and
+One LM iteration over 24k Python-side factors would cost seconds, GTSAM's own ``linearize`` +
+``sparseJacobian_`` + scatter costs several times a whole refine, and vectorised numpy still makes
+~50 passes over the observations (docs/facts.md); the loops below, compiled by numba, make one, and
+accumulate the normal equations in the same pass. ``tests/test_projection.py`` checks that residuals and
 Jacobians equal GTSAM's to 1e-9, so this is a faster path to the same numbers, not a second model.
 
 Conventions (GTSAM's): a pose is camera-to-world ``(R, t)``, camera z forward, x right, y down; the
@@ -163,10 +163,9 @@ def _invalid(message: str) -> Exception:
 # inputs (``_observation``) into the columns of a local buffer, then the projection and the products
 # run over the chunk as one loop that the compiler vectorises (4 observations per instruction); only
 # the sums into U, V, W and g stay one observation at a time, in the observations' order. Each
-# observation's arithmetic is unchanged: the same bits as one at a time, 14-18 % faster at k = 40
-# (docs/facts.md). Gathering first is what lets the compiler vectorise: it cannot bound loads
+# observation's arithmetic is unchanged: the same bits as one at a time (docs/facts.md). Gathering first is what lets the compiler vectorise: it cannot bound loads
 # through cam[i] from the caller's arrays, but can from a buffer allocated here. 64 observations
-# keep the buffers in L1 (256 and more were slower). The residuals alone gain nothing from it (the
+# keep the buffers in L1. The residuals alone gain nothing from it (the
 # gather costs what their projection does): they take one observation at a time. The kernels
 # compile with error_model="numpy": no Python check of a division, which is an exit from the loop.
 CHUNK = 64

@@ -376,7 +376,7 @@ class IncrementalSfM:
                                     np.full(len(uv), self.config.pixel_sigma), self.calibration)
         cam_row, pt_row = np.empty(len(self._R), np.int64), np.empty(len(self._points), np.int64)
         cam_row[cams], pt_row[pts] = np.arange(len(cams)), np.arange(len(pts))
-        rows = (cam_row[cam_idx], pt_row[pt_idx])  # a gather, not a search of the keys: ~1.5 ms less
+        rows = (cam_row[cam_idx], pt_row[pt_idx])  # a gather, not a search of the keys
         model = ProjectionModel(factors, cam_keys, pt_keys, frozenset(int(X(int(k))) for k in fixed), rows)
         state = ProjectionState(self._R[cams].copy(), self._t[cams].copy(), self._points[pts].copy())
         return MapWindow(free, fixed, pts, factors, model, state)

@@ -14,11 +14,11 @@ from numba.extending import get_cython_function_address
 # Compiled kernels: per point p with blocks a, b (rows ra, rb) of W,
 #   S = U + D - sum_p sum_{a,b} W_a V_p^-1 W_b^T,   r = b_c - sum_p sum_a W_a V_p^-1 b_p,
 #   x_p = V_p^-1 (b_p - sum_a W_a^T x_c[ra]).
-# S's upper triangle only (LAPACK's Cholesky reads no other). A scipy BSR formulation costs ~15 ms
-# at k = 40 (docs/facts.md). The points of one span (``PointBlocks.spans``) go to BLAS together:
+# S's upper triangle only (LAPACK's Cholesky reads no other); a scipy BSR formulation is an order of
+# magnitude slower (docs/facts.md). The points of one span (``PointBlocks.spans``) go to BLAS together:
 # with V_p^-1 = L_p L_p^T (Cholesky) and Z_p = W_p L_p, their whole contribution to S is the
 # rank-3m update -Z Z^T of one diagonal block (syrk) and to r, -Z u with u_p = L_p^T b_p (gemm);
-# 2.3 against 4.0 ms for the scalar pair loops at k = 40 (docs/facts.md). The other points, and any
+# faster than the scalar pair loops (docs/facts.md, "The points of one span"). The other points, and any
 # whose V_p^-1 is not numerically positive definite, take the scalar loops.
 
 # SciPy's Cython BLAS, handed to the kernels as arguments (a function pointer compiled in as a
@@ -73,7 +73,7 @@ def _cholesky3(A):
 
 # H is the block height: 6 for a pose of the compiled path, 1 for GTSAM's scalar rows on the generic
 # path. Each kernel is inlined into one entry point per H (below), so that H is a constant for the
-# compiler and the block loops unroll (~25 % faster than with H a runtime value). W's blocks come in
+# compiler and the block loops unroll (docs/facts.md). W's blocks come in
 # point order (``PointBlocks``): point p's are Wd[point_ptr[p]:point_ptr[p + 1]], block q against
 # the rows row[q]:row[q] + H.
 @numba.njit(cache=True, inline="always")
@@ -186,8 +186,8 @@ def _eliminate(H, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span
 def _back_substitute(H, Wd, row, point_ptr, V_inv, bp, xc):
     # x_p = V_p^-1 t, t = b_p - sum_a W_a^T x_c[ra], with the right-hand sides two at a time: six
     # independent sums in registers instead of three, so that the core is not left waiting on each
-    # multiply-add's latency. Every sum in the same order as one at a time (bit for bit): 1.4x faster
-    # at 2 and 4 right-hand sides at k = 40; four at a time is slower (docs/facts.md)
+    # multiply-add's latency. Every sum in the same order as one at a time (bit for bit); four at a
+    # time gained nothing (docs/facts.md)
     npt, _, k = bp.shape
     xp = np.empty((npt, 3, k))
     for p in range(npt):

@@ -60,7 +60,7 @@ class Step:
     def combine(self, coefficients: np.ndarray) -> "Step":
         """sum_i coefficients[i] * column(i) (Eq. 19: Delta_2^b c)."""
         # the points as one (3 np, k) matrix: one BLAS product instead of one per point (np.matmul
-        # on the (np, 3, k) stack), 0.02 against 0.2 ms at k = 40, the same bits (docs/facts.md)
+        # on the (np, 3, k) stack), the same bits (docs/facts.md)
         points = self.points.reshape(-1, self.points.shape[-1]) @ coefficients
         return Step(self.reduced @ coefficients, points.reshape(self.points.shape[:-1]))
 
@@ -75,10 +75,9 @@ class Step:
 
 
 # Reduced unknowns above which the reduced camera system is kept sparse (U too) and factorised as a
-# band, by W's block height H. Measured on the synthetic window (benchmarks/window_speed.py, one solve
-# with two right-hand sides, docs/facts.md): with 6 x 6 pose blocks the band is 5 % faster than dense
-# at 240 unknowns (k = 40), 11 % at 360, 24 % at 600, so it takes over above k = 50 (the paper's
-# k <= 40 windows stay dense); with the generic path's scalar rows (H = 1) it is 1.5x slower even at 600.
+# band, by W's block height H: with 6 x 6 pose blocks the band is faster than dense above about
+# k = 50 keyframes (the paper's k <= 40 windows stay dense); with the generic path's scalar rows
+# (H = 1) it is slower even at 600 (docs/facts.md, "The reduced system of a sequence is a band").
 DENSE_LIMIT = {6: 300, 1: 600}
 
 
@@ -88,7 +87,7 @@ class PointBlocks:
     (in increasing row order), block q against the reduced rows ``row[q]:row[q] + H``.
     ``NormalEquations`` keeps W's blocks in this order, the order in which the elimination and the
     back substitution read them: front to back (W's row-major order, read point by point, is a
-    gather: 25-30 % slower elimination at k = 40, docs/facts.md). ``indptr`` / ``indices`` / ``by_point``
+    gather, docs/facts.md). ``indptr`` / ``indices`` / ``by_point``
     give W's row-major (BSR) pattern. Fixed for a window: its model computes it once and every
     linearisation reuses it."""
 
@@ -126,7 +125,7 @@ class PointBlocks:
         ``h * block_row[i]`` with point ``point[i]`` (-1 in either: it couples nothing). Returns the
         blocks (one per distinct pair) and the point-order block of each observation (-1: none). The
         same as ``of_pattern`` on W's BSR pattern (sorted by row block, then point), by two counting
-        sorts instead of ``np.unique`` and a stable argsort (1.8 -> 0.6 ms a k = 40 window)."""
+        sorts instead of ``np.unique`` and a stable argsort."""
         indptr, indices, by_point, row, point_ptr, block = observation_blocks(
             np.asarray(block_row, np.int64), np.asarray(point, np.int64), n_rows // h, n_points, h)
         return cls(h, n_rows, row, point_ptr, indptr, indices, by_point), block

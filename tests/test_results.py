@@ -1,0 +1,26 @@
+"""docs/results.md and the README's results table are generated from the committed references."""
+
+from benchmarks import results
+
+
+def test_the_results_page_and_the_readme_table_are_current(capsys):
+    assert results.main(["--check"]) == 0
+
+
+def test_a_stale_page_is_reported(tmp_path, monkeypatch, capsys):
+    page = tmp_path / "results.md"
+    page.write_text(results.results_page().replace("| eba |", "| eba (edited by hand) |", 1))
+    monkeypatch.setattr(results, "RESULTS", page)
+    monkeypatch.setattr(results, "ROOT", tmp_path)
+    readme = tmp_path / "README.md"
+    readme.write_text(results.README.read_text())
+    monkeypatch.setattr(results, "README", readme)
+    assert results.main(["--check"]) == 1
+    assert "stale: results.md" in capsys.readouterr().err
+
+
+def test_the_readme_table_is_table_1_of_the_full_drive_beside_the_paper():
+    table = results.readme_table().splitlines()
+    assert table[0].startswith("| method | m_gps |") and table[0].endswith("| paper m_gps | paper m_gt |")
+    eba = next(line for line in table if line.startswith("| eba |"))
+    assert eba.endswith("| 2.48 | 5.49 |")  # the paper's Table 1
