@@ -14,6 +14,11 @@ Q per keyframe (random walks scaled by the distance travelled d = |u|):
 R: ``gps_sigma`` per axis (the runner passes the GPS model's stationary error). A GPS fix whose innovation has a Mahalanobis
 distance beyond the chi-square 99.9 % quantile (3 dof) is rejected and counted (status "gps-outlier").
 Filtered, not smoothed: a keyframe's position is the estimate at its time.
+
+With ``baseline_gps="markov"`` the GPS is modelled as it is: each fix once, at its time, its error a
+Gauss-Markov bias (an augmented state) plus white noise, and the SfM's drift as random walks per metre
+of its heading and scale (``fusion.sequence.drift_filter.MotionAndGPS``, the filter the fusion
+pipeline's ``--gps-bias markov`` runs, on the unfused SfM's motion); the height is the GPS's.
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ from scipy.stats import chi2
 
 from factors.projection import Calibration
 from fusion.sequence import FrontEnd, Keyframe, KeyframeReport, KeyframeStatus, PipelineConfig
+from fusion.sequence.drift_filter import SfMDrift
+from fusion.sequence.pipeline import GPSBiasTracker
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +62,18 @@ class EKFEstimator:
         self.filter: ExtendedKalmanFilter | None = None
         self._positions: list[np.ndarray] = []
         self._last_sfm: np.ndarray | None = None
+        self.bias = GPSBiasTracker(self.front, config.gps_noise(), SfMDrift(*config.sfm_drift)) \
+            if config.baseline_gps == "markov" else None
+        self._heights: dict[int, float] = {}  # (markov) each keyframe's GPS height
 
     def positions(self) -> np.ndarray:
+        if self.bias is not None:  # the filter's position at each keyframe it saw, the SfM's at the others
+            out = self.front.positions()
+            height = 0.0
+            for j, xy in sorted(self.bias.motion.positions().items()):
+                height = self._heights.get(j, height)
+                out[j] = np.r_[xy, height]
+            return out
         if self.filter is None:  # never registered: the SfM's own positions
             return self.front.positions()
         out = self.front.positions()
@@ -73,7 +90,15 @@ class EKFEstimator:
         report = self.front.add_keyframe(keyframe)
         t1 = time.perf_counter()
         j = keyframe.index
-        if self.front.registration.registered and self.filter is None:
+        if self.bias is not None:
+            started = self.bias.motion.started
+            self.bias.add_keyframe(keyframe, report)
+            if self.bias.motion.started:
+                report.status = KeyframeStatus.REGISTERED if not started else \
+                    KeyframeStatus.FUSED if len(keyframe.fixes) else KeyframeStatus.NO_GPS
+            if keyframe.gps is not None:
+                self._heights[j] = float(keyframe.gps[2])
+        elif self.front.registration.registered and self.filter is None:
             self._start = j
             self._init(self.front.positions()[j])
             report.status = KeyframeStatus.REGISTERED

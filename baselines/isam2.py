@@ -18,7 +18,15 @@ prior. The current estimate of the recent keyframes and points is written back t
 that tracking continues in the GPS-corrected frame. If an update still fails, the smoother is
 rebuilt without that keyframe's new points and without the point the exception names (logged;
 status "recovered"): iSAM2 from all earlier factors, the window from its keyframes at the front
-end's values."""
+end's values.
+
+GPS (``baseline_gps``): ``white``, one ``GPSFactor`` per keyframe at the GPS interpolated to its
+time, sigma the GPS model's stationary error, as a user who takes the receiver's error for white
+would; ``markov``, each fix once at its own time, the camera centre interpolated between the two
+keyframes around it plus a horizontal bias b equal to the fix up to the white noise
+(``gps_fix_factor``), and the bias a Gauss-Markov chain, one variable per fix
+(``BetweenFactorPoint2`` with the discretised process noise, a ``PriorFactorPoint2`` of its stationary
+deviation on the first); the height keeps the white sigma."""
 
 from __future__ import annotations
 
@@ -29,7 +37,7 @@ from dataclasses import replace
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L, X
+from gtsam.symbol_shorthand import B, L, X
 
 from factors.projection import Calibration
 from fusion.errors import MethodError
@@ -64,6 +72,13 @@ class _Smoother:
         # (fusion.sequence.pipeline.GPSGate) brought the jump to 5.0 m too, but after a turn in place it
         # refused the GPS that iSAM2 needed to recover its heading (800 m mean error instead of 4.2 m)
         self.gps_noise = gtsam.noiseModel.Isotropic.Sigma(3, gps_sigma)
+        self.markov = config.baseline_gps == "markov"
+        noise = config.gps_noise()
+        self.bias_model = noise  # the Gauss-Markov bias and white noise of the fixes (markov)
+        self.fix_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([noise.sigma_white, noise.sigma_white, gps_sigma]))
+        self.fixes: list[np.ndarray] = []  # each keyframe's fixes (markov)
+        self._bias_count = 0
+        self._last_bias: tuple[int, float] | None = None  # (key, time) of the newest bias variable
         self.point_anchor = gtsam.noiseModel.Isotropic.Sigma(3, POINT_ANCHOR_SIGMA)
         self.motion_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, MOTION_PRIOR_SIGMAS[0]),
                                                                    np.full(3, MOTION_PRIOR_SIGMAS[1])])
@@ -96,6 +111,7 @@ class _Smoother:
 
     def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
         t0 = time.perf_counter()
+        self.fixes.append(keyframe.fixes)
         report = self.front.add_keyframe(keyframe)
         j = keyframe.index
         t1 = time.perf_counter()
@@ -117,16 +133,41 @@ class _Smoother:
         view = self.sfm.map
         return gtsam.Pose3(gtsam.Rot3(view.R[k]), view.t[k])
 
-    def _add_gps(self, graph: gtsam.NonlinearFactorGraph, k: int) -> None:
-        gps = self.front.gps[k]
-        if gps is not None:
-            graph.add(gtsam.GPSFactor(X(k), gps, self.gps_noise))
+    def _add_gps(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int, first: int,
+                 stamps: dict | None = None) -> None:
+        """Keyframe k's GPS: its factor (white), or the fixes received since keyframe k - 1 (markov:
+        each with its bias variable, chained to the previous one; between ``first`` and k only)."""
+        if not self.markov:
+            gps = self.front.gps[k]
+            if gps is not None:
+                graph.add(gtsam.GPSFactor(X(k), gps, self.gps_noise))
+            return
+        if k <= first:
+            return  # fixes before the graph's first keyframe have no keyframe before them
+        times = self.sfm.map.times
+        t0, t1 = times[k - 1], times[k]
+        noise = self.bias_model
+        for t, x, y, z in self.fixes[k]:
+            key = B(self._bias_count)
+            self._bias_count += 1
+            values.insert(key, np.zeros(2))
+            if stamps is not None:
+                stamps[key] = float(k)
+            if self._last_bias is None:
+                graph.add(gtsam.PriorFactorPoint2(key, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, noise.sigma_markov)))
+            else:
+                phi = np.exp(-(t - self._last_bias[1]) / noise.tau)
+                graph.add(gtsam.BetweenFactorPoint2(self._last_bias[0], key, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(
+                    2, noise.sigma_markov * np.sqrt(max(1.0 - phi**2, 1e-12)))))
+            w = float(np.clip((t - t0) / (t1 - t0), 0.0, 1.0)) if t1 > t0 else 1.0
+            graph.add(gps_fix_factor([X(k - 1), X(k)], [1.0 - w, w], key, np.array([x, y, z]), self.fix_noise))
+            self._last_bias = (key, t)
 
     def _keyframe_factors(self, j: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, set[int]]:
         """Keyframe j's pose, GPS factor, motion prior and observations; also the points it sees."""
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(X(j), self._pose(j))
-        self._add_gps(graph, j)
+        self._add_gps(graph, values, j, self._first_keyframe(j))
         # a weak motion prior (the front end's relative pose) keeps a keyframe with few or no points
         # well-posed, e.g. while the front end re-initialises after losing the map
         graph.add(gtsam.BetweenFactorPose3(X(j - 1), X(j), self._pose(j - 1).between(self._pose(j)), self.motion_prior))
@@ -238,7 +279,7 @@ class ISAM2Estimator(_Smoother):
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for k in range(j + 1):
             values.insert(X(k), self._pose(k))
-            self._add_gps(graph, k)
+            self._add_gps(graph, values, k, 0)
         graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), self.first_pose_prior))
         for k in range(j + 1):
             self._add_observations(graph, values, k, 0)
@@ -297,6 +338,9 @@ class ISAM2Estimator(_Smoother):
         for p in self.in_graph_points:
             if L(p) in keys:
                 values.insert(L(p), points[p])
+        for key in keys:  # the GPS bias variables (markov): linear, any start will do
+            if gtsam.Symbol(key).chr() == ord("b"):
+                values.insert(key, np.zeros(2))
         return values
 
     def _refresh_all(self) -> None:
@@ -352,11 +396,12 @@ class FixedLagEstimator(_Smoother):
         """Everything of the window ending at keyframe j at the front end's values, without ``drop``."""
         first = self._first_keyframe(j)
         self.in_graph_points, self.last_seen = set(drop), {}  # the dropped points do not enter
+        self._last_bias = None  # a new chain: the window's first bias takes the stationary prior
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         for k in range(first, j + 1):
             values.insert(X(k), self._pose(k))
             stamps[X(k)] = float(k)
-            self._add_gps(graph, k)
+            self._add_gps(graph, values, k, first, stamps)
             if k > first:
                 graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), self._pose(k - 1).between(self._pose(k)),
                                                    self.motion_prior))
@@ -372,6 +417,9 @@ class FixedLagEstimator(_Smoother):
     def _update(self, j: int, keyframe: Keyframe) -> KeyframeStatus:
         graph, values, seen = self._keyframe_factors(j)
         stamps = {X(j): float(j)}
+        for key in values.keys():  # the bias variables of this keyframe's fixes (markov)
+            if gtsam.Symbol(key).chr() == ord("b"):
+                stamps[key] = float(j)
         for p in seen:
             stamps[L(p)] = float(j)
             self.last_seen[p] = j
@@ -425,6 +473,30 @@ class FixedLagEstimator(_Smoother):
 
     def _estimated_points(self) -> set[int]:
         return self.estimated
+
+
+def gps_fix_factor(pose_keys: list[int], weights: list[float], bias_key: int, fix: np.ndarray,
+                   noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+    """A GPS fix at a time between keyframes: the camera centre interpolated to its time
+    (sum_i w_i t_i over ``pose_keys``) plus the horizontal bias (b_e, b_n, 0) equals the fix up to
+    the noise. GTSAM has no factor for an interpolated position with a bias, hence a
+    ``CustomFactor``; its Jacobians (a pose's translation moves by R v in GTSAM's chart) are tested
+    against numerical ones."""
+    weights = [float(w) for w in weights]
+    fix = np.asarray(fix, float)
+    lift = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        keys = this.keys()
+        poses = [values.atPose3(k) for k in keys[:-1]]
+        residual = sum(w * p.translation() for w, p in zip(weights, poses)) + lift @ values.atPoint2(keys[-1]) - fix
+        if H is not None:
+            for i, (w, p) in enumerate(zip(weights, poses)):
+                H[i] = np.hstack([np.zeros((3, 3)), w * p.rotation().matrix()])
+            H[len(poses)] = lift
+        return residual
+
+    return gtsam.CustomFactor(noise, [*pose_keys, bias_key], error)
 
 
 def _points_of(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:

@@ -22,7 +22,7 @@ import json
 import logging
 import os
 import platform
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable
@@ -96,7 +96,13 @@ class RunSpec:
 
 
 def make_estimator(spec: RunSpec, scenario: Scenario) -> Estimator:
-    return method(spec.method).factory(scenario.calibration, spec.config)
+    """The run's estimator; a method that models the GPS's bias is told the scenario's receiver model
+    unless the run gives one (``gps_model``)."""
+    config = spec.config
+    if config.gps_model is None and "markov" in (config.gps_bias, config.baseline_gps):
+        noise = scenario.gps_noise
+        config = replace(config, gps_model=(noise.tau, noise.sigma_markov, noise.sigma_white))
+    return method(spec.method).factory(scenario.calibration, config)
 
 
 def location_stats(err: np.ndarray) -> dict:

@@ -20,7 +20,7 @@ def perfect():
 
 
 def feed(estimator, scenario, gps_off_after=None):
-    for kf in keyframes(scenario, gps_at_keyframes(scenario).xyz):
+    for kf in keyframes(scenario, gps_at_keyframes(scenario)):
         if gps_off_after is not None and kf.index > gps_off_after:
             kf = Keyframe(kf.index, kf.time, kf.tracks, kf.uv, None)
         estimator.add_keyframe(kf)
@@ -60,7 +60,7 @@ def test_the_smoothers_find_every_inlier_view_of_a_new_point(perfect):
     from fusion.sequence.sfm import triangulation_angle
 
     estimator = ISAM2Estimator(perfect.calibration, 0.1, PipelineConfig(k=20))
-    for kf in keyframes(perfect, gps_at_keyframes(perfect).xyz):
+    for kf in keyframes(perfect, gps_at_keyframes(perfect)):
         if kf.index == 40:
             break
         estimator.add_keyframe(kf)
@@ -100,3 +100,37 @@ def test_ekf_starts_with_the_gps_sigma_it_is_given(perfect):
         estimator = EKFEstimator(perfect.calibration, sigma, PipelineConfig(k=20))
         estimator._init(np.zeros(3))
         np.testing.assert_allclose(np.diag(estimator.filter.P)[:3], sigma**2)
+
+
+def test_the_gps_fix_factor_jacobians_equal_numerical_ones():
+    """The markov baselines' fix factor: r = (1 - w) t_a + w t_b + (b, 0) - g, its Jacobians against
+    central differences in GTSAM's own charts (Pose3's retract, Point2's)."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, X
+
+    from baselines.isam2 import gps_fix_factor
+
+    rng = np.random.default_rng(3)
+    values = gtsam.Values()
+    for k in (0, 1):
+        values.insert(X(k), gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.5, 3)), rng.normal(0, 5, 3)))
+    values.insert(B(0), rng.normal(0, 3, 2))
+    fix = rng.normal(0, 5, 3)
+    factor = gps_fix_factor([X(0), X(1)], [0.3, 0.7], B(0), fix, gtsam.noiseModel.Unit.Create(3))
+    expected = 0.3 * values.atPose3(X(0)).translation() + 0.7 * values.atPose3(X(1)).translation() \
+        + np.r_[values.atPoint2(B(0)), 0.0] - fix
+    np.testing.assert_allclose(factor.unwhitenedError(values), expected, atol=1e-12)
+    jacobians = factor.linearize(values).jacobian()[0]  # [d/dX0 (6), d/dX1 (6), d/dB0 (2)]
+    h = 1e-6
+    for column, (key, dim) in enumerate([(X(0), 6)] * 6 + [(X(1), 6)] * 6 + [(B(0), 2)] * 2):
+        index = column % 6 if column < 12 else column - 12
+        delta = np.zeros(dim)
+        delta[index] = h
+        moved = [gtsam.Values(values), gtsam.Values(values)]
+        for sign, v in zip((1.0, -1.0), moved):
+            if dim == 6:
+                v.update(key, values.atPose3(key).retract(sign * delta))
+            else:
+                v.update(key, values.atPoint2(key) + sign * delta)
+        numerical = (factor.unwhitenedError(moved[0]) - factor.unwhitenedError(moved[1])) / (2 * h)
+        np.testing.assert_allclose(jacobians[:, column], numerical, atol=1e-6)

@@ -124,14 +124,13 @@ def test_paper_claims_are_checked():
 
 
 def test_plan_carries_the_options_beyond_the_paper_to_the_fusion_runs():
-    """reproduce --damping warm --final global --gps-bias markov: every fusion run (and the weight
-    sweep) with the options, the bias on UBA and IBA only; the other methods as they are."""
-    config = ReproduceConfig(options=PipelineConfig(damping="warm", final="global", gps_bias="markov", gps_bias_tau=20.0))
-    names = {s.name for s in plan(config)}
-    assert {"sfm_k40", "gps_k40", "isam2_k40", "ekf_k40", "uba_k40_warm_global_markov_tau20",
-            "iba_k30_warm_global_markov_tau20", "eba_k40_warm_global", "iba_k40_w0.1_warm_global_markov_tau20"} <= names
-    assert not any(n.startswith("eba") and n.endswith("markov") for n in names)
-    assert main(["reproduce", "--gps-bias", "markov", "--out", "unused"]) == 2
+    """reproduce --damping warm --final global --gps-bias markov --baseline-gps markov: every run takes
+    the options that apply to its method (the fusion BAs and the weight sweep the fusion options, the
+    baselines theirs, final-weight-scale UBA and IBA only); the others run as they are."""
+    options = PipelineConfig(damping="warm", final="global", gps_bias="markov", baseline_gps="markov")
+    names = {s.name for s in plan(ReproduceConfig(options=options))}
+    assert {"sfm_k40", "gps_k40", "isam2_k40_markov", "ekf_k40_markov", "uba_k40_warm_global_markov",
+            "iba_k30_warm_global_markov", "eba_k40_warm_global_markov", "iba_k40_w0.1_warm_global_markov"} <= names
     names = {s.name for s in plan(ReproduceConfig(options=PipelineConfig(final="global", final_weight_scale=10.0)))}
     assert {"uba_k40_global_fw10", "iba_k30_global_fw10", "eba_k40_global", "iba_k40_w0.1_global_fw10"} <= names
     assert main(["reproduce", "--final-weight-scale", "10", "--out", "unused"]) == 2

@@ -95,14 +95,14 @@ def test_warm_damping_starts_from_the_last_accepted_lambda():
     from fusion import EBA
 
     pipeline = FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig(damping="warm"))
-    assert pipeline._strategy() == EBA()
+    assert pipeline._strategy(None) == EBA()
     pipeline._lambda = 1e-9
-    assert pipeline._strategy().lambda_init == 1e-6
+    assert pipeline._strategy(None).lambda_init == 1e-6
     pipeline._lambda = 1e-4
-    assert pipeline._strategy() == EBA(lambda_init=1e-4)
+    assert pipeline._strategy(None) == EBA(lambda_init=1e-4)
     paper = FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig())
     paper._lambda = 1e-4
-    assert paper._strategy() == EBA()
+    assert paper._strategy(None) == EBA()
     with pytest.raises(FusionError, match="--damping must be one of 'paper', 'warm', got 'hot'"):
         PipelineConfig(damping="hot")
 
@@ -118,8 +118,14 @@ def test_each_option_is_checked_where_it_is_declared():
         FusionPipeline(camera, strategy, PipelineConfig(final="global", gps_bias="markov"))
     with pytest.raises(FusionError, match="--final-weight-scale needs --final global"):
         PipelineConfig(final_weight_scale=10.0)
-    with pytest.raises(FusionError, match="--gps-bias-tau needs --gps-bias markov"):
-        PipelineConfig(gps_bias_tau=20.0)
+    with pytest.raises(FusionError, match="--gps-bias markov gives the fusions their GPS target"):
+        PipelineConfig(gps_bias="markov", gps_keyframes="window")
+    with pytest.raises(FusionError, match="--baseline-gps is an option of the baselines"):
+        FusionPipeline(camera, IBA(), PipelineConfig(baseline_gps="markov"))
+    with pytest.raises(FusionError, match="--sfm-drift or --gps-model"):
+        PipelineConfig(sfm_drift=(0.0, 0.0, 0.0))
+    with pytest.raises(FusionError, match="--sfm-drift or --gps-model"):
+        PipelineConfig(gps_model=(0.0, 3.2, 1.0))
     with pytest.raises(FusionError, match="--final-weight-scale is an option of uba and iba, not of eba"):
         FusionPipeline(camera, EBA(), PipelineConfig(final="global", final_weight_scale=10.0))
     with pytest.raises(FusionError, match="--damping is an option of the fusion BAs"):

@@ -145,8 +145,9 @@ def test_resuming_redoes_nothing_and_an_interruption_loses_nothing(tiny_study):
 @pytest.mark.parametrize("argv, message", [
     (["--drives", "moon"], "unknown drive"),
     (["--methods", "sqp"], "unknown method"),
-    (["--methods", "eba+global+markov"], "unknown option +markov"),
-    (["--methods", "iba+markov"], "--gps-bias needs --final global"),
+    (["--methods", "sfm+markov"], "unknown option +markov"),
+    (["--methods", "isam2+warm"], "unknown option +warm"),
+    (["--methods", "iba+markov+window"], "--gps-bias markov gives the fusions their GPS target"),
     (["--methods", "eba+global+fw10"], "unknown option +fw10"),
     (["--methods", "iba+warm+fw10"], "--final-weight-scale needs --final global"),
     (["--methods", "iba+global+fw0"], "--final-weight-scale must be > 0"),

@@ -20,7 +20,8 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import FusionError, InputError
+from .drift_filter import GPSNoise, SfMDrift
 from .sfm import SfMConfig
 
 # What a method is, for the options that only some methods take:
@@ -86,12 +87,24 @@ class PipelineConfig:
         "none", "global: after the last keyframe, one constrained BA of the method over the whole map with "
         "every keyframe's GPS (beyond the paper)", roles=("fusion",))
     gps_bias: Literal["none", "markov"] = option(
-        "none", "markov: the global pass's GPS term (UBA, IBA) takes the GPS error for a Gauss-Markov bias, "
-        "eliminated: c^T Q c instead of ||c||^2 (beyond the paper)", roles=("weighted",),
-        requires=("final", "global"))
-    gps_bias_tau: float = option(30.0, "the Gauss-Markov bias's correlation time (s; the simulated "
-                                 "receiver's)", label="tau", roles=("weighted",), minimum=0.0, above=True,
-                                 requires=("gps_bias", "markov"), metavar="SECONDS")
+        "none", "markov: each fusion's GPS target is the position a Kalman filter of the GPS's Gauss-Markov "
+        "bias and the SfM's drift gives (the fixes at their times, counted once), and the global pass's the "
+        "smoothed position (beyond the paper; docs/methods.md)", roles=("fusion",))
+    image_bound: Literal["paper", "statistical"] = option(
+        "paper", "statistical: e_t = the 99 %% quantile of the truth's e, sigma^2 chi2(m) with sigma^2 = e(x*) / "
+        "(m - n) (m residuals, n unknowns), instead of 1.05^2 e(x*) (beyond the paper)", roles=("fusion",))
+    baseline_gps: Literal["white", "markov"] = option(
+        "white", "markov: the baselines take each fix once at its time, with the Gauss-Markov bias as a state "
+        "(iSAM2: a chain of bias variables; the EKF: an augmented state); white: a GPS factor per keyframe, "
+        "its error white", roles=("baseline",))
+    gps_model: tuple[float, float, float] | None = option(
+        None, "the GPS error model of the markov methods: correlation time (s), Gauss-Markov and white "
+        "standard deviations per axis (m) (default: the scenario's receiver, else 30 s, 3.2 m, 1.0 m)",
+        label="gm", roles=("fusion", "baseline"), metavar=("TAU", "SIGMA_MARKOV", "SIGMA_WHITE"))
+    sfm_drift: tuple[float, float, float] = option(
+        (0.0015, 0.008, 0.0), "the SfM's drift that the markov methods assume: random walks per sqrt(m) of its "
+        "heading (rad) and log-scale, and a white position error (m) (benchmarks.limit fits it)",
+        label="sd", roles=("fusion", "baseline"), metavar=("HEADING", "SCALE", "POSITION"))
     final_weight_scale: float = option(
         1.0, "the global pass's beta (UBA) or gamma (IBA) of Eq. 22 times this (gamma x 10: a weaker pull to "
         "the GPS)", label="fw", roles=("weighted",), minimum=0.0, above=True, requires=("final", "global"),
@@ -121,6 +134,18 @@ class PipelineConfig:
                     raise InputError(f"{flag(f.name)} needs {flag(other)} {wanted}")
         if self.gps_keyframes == "window" and self.lever_arm is not None:
             raise InputError(f"{flag('gps_keyframes')} window and {flag('lever_arm')} cannot be combined")
+        if self.gps_bias == "markov" and (self.gps_keyframes == "window" or self.lever_arm is not None):
+            raise InputError(f"{flag('gps_bias')} markov gives the fusions their GPS target: it cannot be combined "
+                             f"with {flag('gps_keyframes')} window or {flag('lever_arm')}")
+        try:
+            SfMDrift(*self.sfm_drift)
+            self.gps_noise()
+        except FusionError as exc:
+            raise InputError(f"{flag('sfm_drift')} or {flag('gps_model')}: {exc}") from None
+
+    def gps_noise(self) -> GPSNoise:
+        """The GPS error model of the markov methods (``gps_model``, else the default receiver's)."""
+        return GPSNoise() if self.gps_model is None else GPSNoise(*self.gps_model)
 
     # --- which method takes which option --------------------------------------------------------
     def check_method(self, method: str, roles: frozenset[str] | set[str]) -> None:
@@ -200,9 +225,9 @@ def choices(name: str) -> tuple | None:
 def tuple_length(name: str) -> int | None:
     """The length of an option whose value is an optional tuple of numbers, None for another."""
     kind = _TYPES[name]
-    if get_origin(kind) not in (Union, types.UnionType):
-        return None
-    return len(get_args([a for a in get_args(kind) if a is not type(None)][0]))
+    if get_origin(kind) in (Union, types.UnionType):
+        kind = [a for a in get_args(kind) if a is not type(None)][0]
+    return len(get_args(kind)) if get_origin(kind) is tuple else None
 
 
 def flag(name: str) -> str:
@@ -272,8 +297,8 @@ def _check_value(name: str, value: Any, opt: Option) -> None:
             raise InputError(f"{flag(name)} must be one of {', '.join(map(repr, choices))}, got {value!r}")
         return
     length = tuple_length(name)
-    if length is not None:  # an optional tuple of numbers
-        if value is None:
+    if length is not None:  # a tuple of numbers, perhaps optional
+        if value is None and get_origin(kind) in (Union, types.UnionType):
             return
         try:
             numbers = np.asarray(value, float).ravel()

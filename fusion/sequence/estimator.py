@@ -42,6 +42,9 @@ class Keyframe:
     tracks: np.ndarray  # (m,) track ids
     uv: np.ndarray  # (m, 2) pixels
     gps: np.ndarray | None = None  # (3,) GPS position in the local frame at this time; None: no fix
+    # the GPS fixes received since the previous keyframe (its time excluded, this one's included):
+    # (m, 4) rows of time and local position; each fix of the log is given once, to one keyframe
+    fixes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
 
 @dataclass

@@ -1,10 +1,11 @@
 """The global pass (``--final global``, beyond the paper): after the last keyframe, one constrained BA of
 the pipeline's strategy over the whole current map.
 
-Every keyframe with a GPS fix the gate accepted is in c, e is the reprojection error of every kept
-observation (the few of points drawn into a camera, nearer than ``GLOBAL_MIN_DEPTH``, made outliers
-first), e_t = e_t_ratio e(x*) with x* the map at the end of the sequence. The reduced camera system of
-a sequence is a narrow band: it is solved sparse (``normal.DENSE_LIMIT``).
+Every keyframe with a GPS fix the gate accepted is in c (with the GPS bias filter, every keyframe it
+saw, at its smoothed position), e is the reprojection error of every kept observation (the few of
+points drawn into a camera, nearer than ``GLOBAL_MIN_DEPTH``, made outliers first), e_t = e_t_ratio
+e(x*) with x* the map at the end of the sequence (or the statistical bound). The reduced camera
+system of a sequence is a narrow band: it is solved sparse (``normal.DENSE_LIMIT``).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from ..errors import FusionError
-from ..solver.costs import GaussMarkovGPS
 from ..solver.problem import FusionProblem
 from ..solver.strategies import Strategy
 from .config import PipelineConfig
@@ -45,12 +45,13 @@ class GlobalPass:
             weight = strategy.weight_parameter
             strategy = replace(strategy, **{weight: getattr(strategy, weight) * config.final_weight_scale})
         self.strategy, self.weight_scale = strategy, config.final_weight_scale
-        self.gps_error = GaussMarkovGPS(config.gps_bias_tau) if config.gps_bias == "markov" else None
+        self.statistical = config.image_bound == "statistical"
 
-    def run(self, sfm: IncrementalSfM, gps: list[np.ndarray | None], gated: set[int]) -> dict | None:
+    def run(self, sfm: IncrementalSfM, gps: list[np.ndarray | None], gated: set[int],
+            targets: dict[int, np.ndarray] | None = None) -> dict | None:
         """The pass over ``sfm``'s current map with the keyframes' ``gps`` (those in ``gated`` left
-        out); the map is updated if the strategy accepts. Returns what it did (summary.json's
-        ``final_pass``), None if there was nothing to fuse."""
+        out), or the ``targets`` of the keyframes that have one; the map is updated if the strategy
+        accepts. Returns what it did (summary.json's ``final_pass``), None if there was nothing to fuse."""
         t0 = time.perf_counter()
         try:
             near = sfm.drop_near_observations(GLOBAL_MIN_DEPTH)
@@ -59,17 +60,17 @@ class GlobalPass:
             log.warning("global pass skipped: %s", exc)
             return None
         keys = {int(i): int(X(int(i))) for i in window.free}
-        fixes = {keys[i]: gps[i] for i in keys if gps[i] is not None and i not in gated}
+        if targets is None:
+            fixes = {keys[i]: gps[i] for i in keys if gps[i] is not None and i not in gated}
+        else:
+            fixes = {keys[i]: targets[i] for i in keys if i in targets and i not in gated}
         if not fixes:
             return None
         strategy = self.strategy
         try:
-            times = None
-            if self.gps_error is not None:
-                keyframe_times = sfm.map.times
-                times = {key: keyframe_times[i] for i, key in keys.items()}
-            problem = FusionProblem._from_arrays(window.model, window.state, fixes, gps_error=self.gps_error,
-                                                 gps_times=times)
+            problem = FusionProblem._from_arrays(window.model, window.state, fixes)
+            if self.statistical:
+                strategy = replace(strategy, e_t_ratio=problem.statistical_bound())
             result = strategy.refine(problem)
         except FusionError as exc:
             log.warning("global pass failed: %s", exc)

@@ -29,14 +29,13 @@ from .config import PipelineConfig
 from .estimator import Keyframe, KeyframeReport, KeyframeStatus
 from .gate import Divergence, GPSGate
 from .global_pass import GlobalPass
+from .drift_filter import GPSNoise, MotionAndGPS, SfMDrift
 from .registration import Registration
 from .sfm import IncrementalSfM, MapWindow, SfMFailure, SfMMap
 
 log = logging.getLogger(__name__)
 
 WARM_LAMBDA = (1e-6, 1e2)  # the clamp of a warm-started lambda ("warm" damping)
-
-
 class FrontEnd:
     """Steps 1-4 of Sec. 5.1 and the registration, one keyframe at a time: what every method with a
     camera builds on. ``add_keyframe`` poses the keyframe (``IncrementalSfM``), registers the map in
@@ -91,7 +90,7 @@ class FrontEnd:
                 report.status = KeyframeStatus.REGISTERED
         t_step = time.perf_counter()
         if self.registration.registered and posed and report.status != KeyframeStatus.FAILED:
-            self._step(j, report)
+            self._step(keyframe, report)
         # the refit waits for a keyframe that the SfM posed by P3P and the fusion kept or judged
         if (self.registration.awaiting_refit and not report.pose_predicted
                 and report.status in (KeyframeStatus.SFM, KeyframeStatus.FUSED, KeyframeStatus.REJECTED)):
@@ -102,11 +101,11 @@ class FrontEnd:
         report.seconds = time.perf_counter() - t_start
         return report
 
-    def _step(self, j: int, report: KeyframeReport) -> None:
+    def _step(self, keyframe: Keyframe, report: KeyframeReport) -> None:
         """What a method adds once the keyframe is posed in the registered map (step 5)."""
 
     def _refitted(self) -> None:
-        """Called after the registration was refit (a new frame)."""
+        """Called after the registration was refit (a new frame; ``registration.events[-1]``)."""
 
     def restart(self, j: int) -> None:
         """The map is lost (or broken) at keyframe j: the SfM re-initialises from j + 1 on. The new
@@ -116,6 +115,53 @@ class FrontEnd:
         if self.config.reregister_after_restart and self.registration.registered:
             self.registration.restart((j + 1, len(self.sfm.map.points)))
             log.warning("keyframe %d: the re-initialised map will be registered to the GPS again", j)
+
+
+class GPSBiasTracker:
+    """The GPS bias filter fed by an unfused SfM (beyond the paper: ``--gps-bias markov``,
+    ``--baseline-gps markov``). ``front`` is the SfM alone with its registration and refit; after it
+    has taken each keyframe, ``add_keyframe`` gives the filter (``MotionAndGPS``) its motion since the
+    filter's last keyframe and the fixes received since. The motion must not come from a map that the
+    filter's own targets deformed: fed the fused map's motion, the filter reads its targets back and
+    its error doubled (docs/facts.md). The filter starts once the front is registered, takes a refit's
+    scale, and starts again after the front's map was lost."""
+
+    def __init__(self, front: FrontEnd, noise: GPSNoise, drift: SfMDrift):
+        self.front, self.noise, self.drift = front, noise, drift
+        self.motion = MotionAndGPS(noise, drift)
+        self._pending: list[np.ndarray] = []  # fixes received since the filter's last keyframe
+        self._events = 0  # the front's registrations and refits seen
+
+    def add_keyframe(self, keyframe: Keyframe, report: KeyframeReport) -> None:
+        """After the front end took ``keyframe`` (its ``report``)."""
+        front, j = self.front, keyframe.index
+        events = front.registration.events
+        if not front.registration.registered:  # not yet, or lost: the filter starts again at the next registration
+            if self.motion.started:
+                self.motion, self._pending = MotionAndGPS(self.noise, self.drift), []
+            self._events = len(events)
+            return
+        for event in events[self._events:]:
+            if event["event"] == "refit" and self.motion.started:
+                self.motion.rescaled(event["scale"])
+        self._events = len(events)
+        self._pending.append(keyframe.fixes)
+        if report.status in (KeyframeStatus.FAILED, KeyframeStatus.INIT):
+            return  # no pose of its own: its fixes wait for the next posed keyframe
+        view = front.sfm.map
+        pose = (view.R[j], view.t[j])
+        if not self.motion.started:
+            self.motion.start(j, keyframe.time, *pose)
+            previous = pose
+        else:
+            previous = (view.R[self.motion.last], view.t[self.motion.last])
+        fixes = np.concatenate(self._pending)
+        self._pending = []
+        self.motion.keyframe(j, keyframe.time, previous, pose, fixes)
+
+    def smoothed(self, keyframes: list[int] | None = None) -> dict[int, np.ndarray]:
+        """The smoothed horizontal positions given the fixes so far (``MotionAndGPS.smoothed``)."""
+        return self.motion.smoothed(keyframes) if self.motion.started else {}
 
 
 class FusionPipeline(FrontEnd):
@@ -133,11 +179,26 @@ class FusionPipeline(FrontEnd):
         self.divergence = Divergence.from_config(config)
         self._lambda: float | None = None  # the last accepted lambda of a fusion ("warm" damping)
         self.final_pass: dict | None = None  # what the global pass did (summary.json)
+        self.bias: GPSBiasTracker | None = None  # the GPS bias filter (``gps_bias="markov"``)
+        if config.gps_bias == "markov":  # fed by the SfM alone, run beside the fused map
+            alone = FrontEnd(calibration, config, name=f"{self.name}-odometry")
+            self.bias = GPSBiasTracker(alone, config.gps_noise(), SfMDrift(*config.sfm_drift))
+
+    def add_keyframe(self, keyframe: Keyframe) -> KeyframeReport:
+        if self.bias is not None:  # the filter's state at this keyframe, before the fusion asks for it
+            self.bias.add_keyframe(keyframe, self.bias.front.add_keyframe(keyframe))
+        return super().add_keyframe(keyframe)
 
     def finish(self) -> None:
-        """After the last keyframe: the "global" pass if asked (``final="global"``)."""
+        """After the last keyframe: the "global" pass if asked (``final="global"``); with the GPS bias
+        filter, its targets are the smoothed positions."""
         if self.config.final == "global" and self.strategy is not None and self.registration.registered:
-            self.final_pass = GlobalPass(self.strategy, self.config).run(self.sfm, self.gps, self.gated)
+            targets = None
+            if self.bias is not None:
+                gps, view = self.gps, self.sfm.map
+                targets = {j: np.r_[xy, gps[j][2] if gps[j] is not None else view.t[j, 2]]
+                           for j, xy in self.bias.smoothed().items()}
+            self.final_pass = GlobalPass(self.strategy, self.config).run(self.sfm, self.gps, self.gated, targets)
 
     def restart(self, j: int) -> None:
         registered = self.registration.registered
@@ -150,9 +211,10 @@ class FusionPipeline(FrontEnd):
         self.gate.reset()  # its offsets were in the old frame
 
     # --- the fusion step (Sec. 5.1, step 5) --------------------------------------------------------
-    def _step(self, j: int, report: KeyframeReport) -> None:
+    def _step(self, keyframe: Keyframe, report: KeyframeReport) -> None:
         cfg = self.config
         sfm = self.sfm
+        j = keyframe.index
         try:
             window = sfm.window(j, cfg.k)
         except SfMFailure as exc:
@@ -192,7 +254,7 @@ class FusionPipeline(FrontEnd):
         pull = np.zeros(3)
         try:
             problem = self._problem(window, x_star, e_star, j, gps)
-            result = self._strategy().refine(problem)
+            result = self._strategy(problem).refine(problem)
         except FusionError as exc:
             log.warning("keyframe %d: fusion failed: %s", j, exc)
             report.status = KeyframeStatus.FUSION_FAILED
@@ -219,7 +281,16 @@ class FusionPipeline(FrontEnd):
         motion, g~_j = t_j(x*) + mean_i (g_i - t_i(x*)) over the window's keyframes whose fix the gate
         accepted: the GPS's white noise averaged over the window, the newest keyframe still the one
         constrained (a constraint on the window's mean position instead leaves its heading free: its
-        error grew to 11 m on the quick drive)."""
+        error grew to 11 m on the quick drive). With the GPS bias filter (``gps_bias="markov"``), x1 is
+        every free keyframe the filter saw, each at its position smoothed by the filter given the fixes
+        so far (a fixed-lag smoother over the window: a keyframe's last window, k - 1 keyframes later,
+        sets its final position), its height the GPS's."""
+        if self.bias is not None:
+            targets = self.bias.smoothed([int(i) for i in window.free if int(i) not in self.gated])
+            view = self.sfm.map
+            fixes = {int(X(i)): np.r_[xy, self.gps[i][2] if self.gps[i] is not None else view.t[i, 2]]
+                     for i, xy in targets.items()}
+            return FusionProblem._from_arrays(window.model, x_star, fixes, e_star=e_star)
         if self.config.gps_keyframes == "window":
             fixes = [(window.row(int(i)), self.gps[i]) for i in window.free
                      if self.gps[i] is not None and i not in self.gated and i >= self.registration.segment[0]]
@@ -228,13 +299,17 @@ class FusionPipeline(FrontEnd):
         return FusionProblem._from_arrays(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm,
                                           e_star=e_star)
 
-    def _strategy(self) -> Strategy:
+    def _strategy(self, problem: FusionProblem) -> Strategy:
         """The paper's strategy, or ("warm" damping) one whose lambda starts from the last accepted
         lambda of the previous fusion, clamped to [1e-6, 1e2]: It_max = 4 is then not spent on steps
-        that a window like the previous one rejects (beyond the paper)."""
-        if self.config.damping == "paper" or self._lambda is None:
-            return self.strategy
-        return replace(self.strategy, lambda_init=float(np.clip(self._lambda, WARM_LAMBDA[0], WARM_LAMBDA[1])))
+        that a window like the previous one rejects (beyond the paper); with the statistical image
+        bound, its e_t for this problem (``FusionProblem.statistical_bound``)."""
+        strategy = self.strategy
+        if self.config.damping == "warm" and self._lambda is not None:
+            strategy = replace(strategy, lambda_init=float(np.clip(self._lambda, WARM_LAMBDA[0], WARM_LAMBDA[1])))
+        if self.config.image_bound == "statistical":
+            strategy = replace(strategy, e_t_ratio=problem.statistical_bound())
+        return strategy
 
     def _uncertainty(self, report: KeyframeReport, window: MapWindow, x, j: int) -> None:
         """The newest keyframe's horizontal 1-sigma (the major semi-axis of its position covariance

@@ -35,13 +35,16 @@ STAGES = ("pose", "triangulation", "lba", "fusion")
 
 @dataclass(frozen=True)
 class GPSAtKeyframes:
-    """The GPS interpolated at the keyframe times (NaN rows in dropouts), and what was cleaned."""
+    """The GPS interpolated at the keyframe times (NaN rows in dropouts), the cleaned fixes, and what
+    was cleaned."""
 
     xyz: np.ndarray  # (n, 3) local ENU
     fixes: int
     dropped_nan: int
     dropped_duplicate: int
     reordered: bool
+    fix_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the cleaned fixes' times ...
+    fix_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # ... and local positions
 
     def info(self) -> dict:
         return {"gps_fixes": self.fixes, "gps_dropped_nan": self.dropped_nan,
@@ -61,17 +64,22 @@ def gps_at_keyframes(scenario: Scenario) -> GPSAtKeyframes:
     rate = 1.0 / float(np.median(np.diff(cleaned.t)))
     max_gap = MAX_GAP_PERIODS / max(rate, 1e-3)  # (at most 3000 s for a log of very sparse fixes)
     xyz = interpolate_positions(cleaned.t, cleaned.xyz, t, max_gap=max_gap)
-    return GPSAtKeyframes(xyz, int(len(cleaned.t)), cleaned.dropped_nan, cleaned.dropped_duplicate, cleaned.reordered)
+    return GPSAtKeyframes(xyz, int(len(cleaned.t)), cleaned.dropped_nan, cleaned.dropped_duplicate, cleaned.reordered,
+                          cleaned.t, cleaned.xyz)
 
 
-def keyframes(scenario: Scenario, gps: np.ndarray) -> Iterator[Keyframe]:
-    """The scenario's keyframes in order, each with its observations and its GPS (None in a dropout)."""
+def keyframes(scenario: Scenario, gps: GPSAtKeyframes) -> Iterator[Keyframe]:
+    """The scenario's keyframes in order, each with its observations, its GPS (None in a dropout)
+    and the fixes received since the previous keyframe."""
     m = scenario.measurements
     bounds = np.searchsorted(m.obs_keyframe, np.arange(m.n_keyframes + 1))
+    fix_bounds = np.searchsorted(gps.fix_t, m.keyframe_time, side="right")
+    fixes = np.column_stack([gps.fix_t, gps.fix_xyz])
     for j in range(m.n_keyframes):
         s = slice(bounds[j], bounds[j + 1])
-        g = gps[j] if np.all(np.isfinite(gps[j])) else None
-        yield Keyframe(j, float(m.keyframe_time[j]), m.obs_track[s], m.obs_uv[s], g)
+        g = gps.xyz[j] if np.all(np.isfinite(gps.xyz[j])) else None
+        received = fixes[(fix_bounds[j - 1] if j else 0):fix_bounds[j]]
+        yield Keyframe(j, float(m.keyframe_time[j]), m.obs_track[s], m.obs_uv[s], g, received)
 
 
 @dataclass
@@ -144,7 +152,7 @@ def run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[i
     gps = gps_at_keyframes(scenario)
     reports = []
     t0 = time.perf_counter()
-    for kf in keyframes(scenario, gps.xyz):
+    for kf in keyframes(scenario, gps):
         reports.append(estimator.add_keyframe(kf))
         if progress is not None:
             progress(kf.index + 1)

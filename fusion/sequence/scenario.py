@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 from factors.projection import Calibration
 
 from ..errors import InputError
+from .drift_filter import GPSNoise
 from .geodesy import LocalFrame
 from .trajectory import Trajectory, read_tum, write_tum
 
@@ -108,6 +109,15 @@ class Scenario:
         if self.truth is not None:
             return self.truth.keyframe_trajectory(self.measurements.keyframe_time)
         return self.groundtruth.at(self.measurements.keyframe_time)
+
+    @property
+    def gps_noise(self) -> GPSNoise:
+        """The receiver's error model: a simulated world's (the ``gps`` table of the config it was
+        generated with), else the default receiver's (``GPSNoise()``)."""
+        gps = self.config.get("gps") if isinstance(self.config, dict) else None
+        if not isinstance(gps, dict) or not {"tau", "sigma_markov", "sigma_white"} <= set(gps):
+            return GPSNoise()
+        return GPSNoise(float(gps["tau"]), float(gps["sigma_markov"]), float(gps["sigma_white"]))
 
     def gps_local(self) -> np.ndarray:
         """GPS fixes in the local ENU frame (pyproj)."""

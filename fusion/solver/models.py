@@ -39,6 +39,8 @@ class ResidualModel(Protocol):
 
     fixed: frozenset[int]  # keys held constant (not unknowns)
     position_index: dict[int, np.ndarray]  # free pose key -> its 3 translation unknowns (reduced)
+    n_residuals: int  # the whitened residuals of e
+    n_unknowns: int  # the unknowns (the fixed keys' excluded)
 
     def error(self, state: "State") -> float: ...
     def linearize(self, state: "State") -> NormalEquations: ...
@@ -123,6 +125,16 @@ class ProjectionModel:
         self._free_cam_rows, self._free_pt_rows = _as_slice(self.free_cams), _as_slice(self.free_pts)
         self.position_index = {int(self.camera_keys[c]): 6 * s + np.arange(3, 6) for s, c in enumerate(self.free_cams)}
         self._camera_row = {int(k): i for i, k in enumerate(self.camera_keys)}
+
+    @property
+    def n_residuals(self) -> int:
+        """The whitened residuals of e: two per factor."""
+        return 2 * len(self.factors)
+
+    @property
+    def n_unknowns(self) -> int:
+        """6 per free camera, 3 per free point."""
+        return 6 * len(self.free_cams) + 3 * len(self.free_pts)
 
     @cached_property
     def _pattern(self) -> tuple[PointBlocks, np.ndarray, tuple[np.ndarray, np.ndarray]]:
@@ -405,6 +417,8 @@ class GraphModel:
         self.position_index = {
             k: self._our_offset[k] + np.arange(3, 6) for k in reduced if self._is_pose[k]
         }
+        self.n_residuals = sum(graph.at(i).dim() for i in range(graph.size()) if graph.at(i) is not None)
+        self.n_unknowns = self.nr + 3 * len(eliminated)
 
     def error(self, values: gtsam.Values) -> float:
         return 2.0 * self.graph.error(values)
@@ -525,6 +539,7 @@ class LeverArmModel:
         self.fixed = model.fixed
         self.position_index = model.position_index
         self.factors = getattr(model, "factors", None)
+        self.n_residuals, self.n_unknowns = getattr(model, "n_residuals", 0), getattr(model, "n_unknowns", 0)
 
     def error(self, state: State) -> float:
         return self.model.error(state)

@@ -13,6 +13,7 @@ from typing import Mapping
 
 import gtsam
 import numpy as np
+from scipy.stats import chi2
 
 from factors.projection import ProjectionFactors
 
@@ -157,6 +158,18 @@ class FusionProblem:
         if self._x_star_values is None:
             self._x_star_values = self.model.to_values(self._x_star)
         return self._x_star_values
+
+    def statistical_bound(self, quantile: float = 0.99) -> float:
+        """e_t / e(x*) of a bound set by the statistics of e (beyond the paper): the truth's e is
+        sigma^2 chi2(m) over the m whitened residuals and sigma^2 = e(x*) / (m - n) with n unknowns,
+        so e_t = sigma^2 times chi2(m)'s ``quantile`` holds the truth with that probability. The
+        paper's 1.05^2 e(x*) excludes it (docs/facts.md). Never below 1.05^2; the paper's ratio if the
+        problem has no redundancy."""
+        m, n = self.model.n_residuals, self.model.n_unknowns
+        paper = 1.05**2
+        if m - n <= 0:
+            return paper
+        return max(float(chi2.ppf(quantile, m)) / (m - n), paper)
 
     @property
     def fast_path(self) -> bool:

@@ -1,0 +1,73 @@
+"""The limit of this camera and this GPS: the GPS bias filter and smoother reach, on errors drawn from
+their own model, the error their covariances predict; the SfM error model is recovered by its fit."""
+
+import numpy as np
+import pytest
+
+from benchmarks.gps_model import GPSModel
+from benchmarks.limit import Path2D, fit_drift, gps_draws, integrate, run_filter, sfm_motion, shape_squares, unit_responses
+from fusion.sequence.drift_filter import GPSNoise, SfMDrift
+
+
+def city_path(seconds: float = 300.0, rate: float = 5.0, seed: int = 0) -> Path2D:
+    """A drive at 10 m/s with smooth turns and two stops, keyframes at ``rate`` Hz."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, seconds, 1.0 / rate)
+    speed = np.where((t % 100.0) < 10.0, 0.0, 10.0)  # a 10 s stop every 100 s
+    turn_rate = 0.08 * np.sin(2 * np.pi * t / 60.0 + rng.uniform(0, 2 * np.pi))
+    heading = np.cumsum(turn_rate * speed / 10.0) / rate
+    xy = np.cumsum(np.column_stack([np.cos(heading), np.sin(heading)]) * speed[:, None] / rate, axis=0)
+    return Path2D(t, xy, heading)
+
+
+def expected_norm(covariance: np.ndarray) -> np.ndarray:
+    """E||e|| of e ~ N(0, covariance) in 2D (..., 2, 2): sqrt(pi / 2) times the mean of
+    sqrt(l1 cos^2 + l2 sin^2) over the angle, l1, l2 the eigenvalues."""
+    eigen = np.linalg.eigvalsh(covariance)
+    angle = np.linspace(0.0, np.pi / 2, 801)
+    radius = np.sqrt(eigen[..., :1] * np.cos(angle) ** 2 + eigen[..., 1:] * np.sin(angle) ** 2)
+    return np.sqrt(np.pi / 2) * np.trapezoid(radius, angle, axis=-1) / (np.pi / 2)
+
+
+@pytest.mark.parametrize("smoother", [False, True], ids=["filter", "smoother"])
+def test_the_filter_and_the_smoother_reach_their_predicted_error_on_their_own_model(smoother):
+    """Errors drawn from the models (the SfM's drift, the GPS's Gauss-Markov bias and white noise, no
+    excursions): the mean error at the keyframes over 300 draws is within 2 % of what the
+    covariances predict; the filter's is below the GPS's, the smoother's below 0.9 of it."""
+    path, noise, drift = city_path(), GPSNoise(30.0, 3.2, 1.0), SfMDrift(0.002, 0.004, 0.0)
+    rng = np.random.default_rng(1)
+    n = 300
+    fix_t = np.arange(0.0, path.t[-1], 1.0)
+    truth_at_fixes = np.column_stack([np.interp(fix_t, path.t, path.xy[:, a]) for a in range(2)])
+    model = GPSModel(tau=noise.tau, sigma_markov=noise.sigma_markov, sigma_white=noise.sigma_white,
+                     excursions_per_hour=0.0)
+    fixes = gps_draws(model, fix_t, truth_at_fixes, rng, n)
+    turns, steps = sfm_motion(path, drift, rng, n, scale0=0.05)
+    heading0 = path.heading[0] + 0.05 * rng.standard_normal(n)
+    filtered, smoothed = run_filter(path, turns, steps, fix_t, fixes, noise, drift, heading0)
+    estimate = smoothed if smoother else filtered
+    measured = np.linalg.norm(estimate - path.xy[None], axis=2).mean()
+    # the error the covariances predict: the same filter on the noise-free motion and fixes
+    _, _, P_filtered, P_smoothed = run_filter(path, path.turns[None], path.steps[None], fix_t, truth_at_fixes[None],
+                                              noise, drift, path.heading[:1], covariances=True)
+    predicted = expected_norm((P_smoothed if smoother else P_filtered)[0]).mean()
+    assert measured == pytest.approx(predicted, rel=0.02)
+    gps = np.linalg.norm(fixes - truth_at_fixes[None], axis=2).mean()
+    assert measured < (0.9 if smoother else 1.0) * gps
+
+
+def test_the_fit_recovers_the_drift_it_was_given():
+    """Shape residuals of trajectories drawn from a known drift, fitted by the same similarity fit:
+    the heading and scale rates come back within 20 %."""
+    path = city_path(seconds=600.0)
+    truth = np.column_stack([path.xy, np.zeros(len(path.t))])
+    given = SfMDrift(0.003, 0.006, 0.0)
+    rng = np.random.default_rng(4)
+    drawn = integrate(path, *sfm_motion(path, given, rng, 40))
+    horizons = (10.0, 30.0, 60.0, 120.0, 240.0)
+    measured = np.array([shape_squares(path.t, drawn, truth, h)[0] / shape_squares(path.t, drawn, truth, h)[1]
+                         for h in horizons])
+    fitted = fit_drift(measured, unit_responses(path, rng, 40, horizons))
+    assert fitted.heading == pytest.approx(given.heading, rel=0.2)
+    assert fitted.scale == pytest.approx(given.scale, rel=0.2)
+    assert fitted.position < 0.2 * given.heading * np.sqrt(10.0)  # no white term where there is none
