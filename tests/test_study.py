@@ -94,7 +94,7 @@ def test_the_study_writes_its_tables(tiny_study):
 
 @pytest.mark.slow
 def test_a_study_of_one_method_writes_its_tables(tiny_study, tmp_path):
-    """The SfM alone (what benchmarks.horizon needs): no pair to compare, no box to draw, no traceback."""
+    """The SfM alone (what benchmarks.limit needs): no pair to compare, no box to draw, no traceback."""
     import shutil
     from dataclasses import replace
 
@@ -245,44 +245,28 @@ def test_runs_start_the_longest_first_and_keep_their_order_within_a_rank(tmp_pat
         "isam2-window", "isam2", "eba", "uba", "iba", "gps", "sfm", "ekf"]
 
 
-def test_horizon_diagnostic_on_exact_shapes():
-    """A path that is the truth up to a similarity keeps its shape (0 m at every horizon); aligned to
-    a GPS that is the truth plus a constant offset, it inherits the offset (ratio 1); aligned to a
-    GPS with white noise, it averages the noise over the window (ratio well below 1)."""
-    from benchmarks.horizon import aligned_to_gps, shape_rms
+def test_the_shape_fit_on_exact_shapes():
+    """A path that is the truth up to a similarity keeps its shape (0 m at every horizon); one bent
+    across the path leaves a residual across it, not along."""
+    from benchmarks.limit import shape_rms, shape_squares
 
-    rng = np.random.default_rng(3)
     t = np.arange(0.0, 120.0, 0.5)
     truth = np.column_stack([10.0 * t, 40.0 * np.sin(t / 15.0), np.zeros_like(t)])
     c, s = np.cos(0.3), np.sin(0.3)
     xy = 0.5 * truth @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + np.array([7.0, -3.0, 0.0])
     for horizon in (10.0, 60.0):
         assert shape_rms(t, xy, truth, horizon) < 1e-9
-    offset = truth + np.array([3.0, -4.0, 0.0])
-    aligned = aligned_to_gps(t, xy, offset, 30.0)
-    np.testing.assert_allclose(np.linalg.norm(aligned - truth, axis=1), 5.0, atol=1e-6)
-    noisy = truth + np.column_stack([rng.normal(0.0, 3.0, (len(t), 2)), np.zeros(len(t))])
-    aligned = aligned_to_gps(t, xy, noisy, 60.0)
-    ratio = np.linalg.norm(aligned - truth, axis=1).mean() / np.linalg.norm(noisy - truth, axis=1).mean()
-    assert ratio < 0.4
-
-
-def test_wiener_bound_between_a_perfect_and_a_useless_camera():
-    from benchmarks.horizon import drift_density, wiener_ratio
-
-    assert wiener_ratio(1e-12) < 0.3  # a camera that keeps the shape: most of the GPS error averages out
-    assert wiener_ratio(1e3) > 0.99  # a camera that drifts at once: the GPS alone
-    assert wiener_ratio(1e-6) < wiener_ratio(1e-5) < wiener_ratio(1e-4)
-    # (2/3) A L^3 per axis, 2D RMS: the fit returns the A that made the data
-    horizons = np.array([10.0, 30.0, 60.0])
-    np.testing.assert_allclose(drift_density(horizons, np.sqrt(2 * (2 / 3) * 4e-5 * horizons**3)), 4e-5, rtol=1e-12)
+    straight = np.column_stack([10.0 * t, np.zeros_like(t), np.zeros_like(t)])
+    bent = straight + np.column_stack([np.zeros_like(t), 0.002 * (t - 60.0) ** 2, np.zeros_like(t)])
+    (along, across), n = shape_squares(t, bent, straight, 60.0)
+    assert n > 0 and across > 0.1 * n and along < 1e-3 * across
 
 
 @pytest.mark.slow
 def test_the_truth_reprojects_worse_than_the_sfm_map(tiny_study, tmp_path):
     """The SfM's points absorb part of the pixel noise, so the true poses and points reproject worse
     than the SfM's own map over its kept observations; a map that is the truth has ratio 1."""
-    from benchmarks.horizon import truth_image
+    from benchmarks.limit import truth_image
     from fusion.sequence.scenario import read_scenario, save_npz
 
     _, out, _, _ = tiny_study
