@@ -51,6 +51,12 @@ POINT_ANCHOR_SIGMA = 100.0  # m: a prior on each point at its triangulation, too
 MOTION_PRIOR_SIGMAS = (0.1, 10.0)  # rad, m: between consecutive keyframes; negligible next to the images
 FIRST_POSE_SIGMAS = (0.01, 1.0)  # rad, m: the prior on the first keyframe of the first update (gauge)
 MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fails
+# The fixed-lag window marginalises what left it in blocks of this many keyframes: GTSAM's
+# IncrementalFixedLagSmoother re-eliminates most of the window whenever it marginalises (0.2-0.4 s an
+# update at k = 40 if every update does, docs/facts.md), incremental updates in between cost what
+# iSAM2's do. A keyframe and the points only it sees leave the window between k and k + 9 keyframes
+# after they entered; what leaves keeps the last estimate it had in the window.
+MARGINALISE_EVERY = 10
 
 
 class _Smoother:
@@ -360,8 +366,9 @@ class FixedLagEstimator(_Smoother):
     """GTSAM's ``IncrementalFixedLagSmoother`` over the fusion window: the k most recent keyframes
     (timestamps are keyframe indices, lag k - 1) and the points they see; a point is re-stamped
     whenever a keyframe observes it, so that it leaves the window with its last observer (points
-    seen after their first keyframe left are kept). A marginalised keyframe keeps the last estimate
-    it had in the window (written back to the front end on every update)."""
+    seen after their first keyframe left are kept). What is older than the lag is marginalised in
+    blocks of ``MARGINALISE_EVERY`` keyframes (the smoother's lag is k - 1 + that in between), and a
+    keyframe keeps the last estimate it had in the window (written back on every update)."""
 
     name = "isam2-window"
 
@@ -432,7 +439,8 @@ class FixedLagEstimator(_Smoother):
         """One smoother update, then the window's estimate written back; on failure the window is
         rebuilt at the front end's values without this keyframe's new points nor the named ones."""
         t0 = time.perf_counter()
-        try:
+        try:  # the window's lag at a block's end, else a block longer (nothing to marginalise)
+            self.smoother.setSmootherLag(self.lag if j % MARGINALISE_EVERY == 0 else self.lag + MARGINALISE_EVERY)
             self.smoother.update(graph, values, stamps)
             ok = True
         except RuntimeError as exc:  # IndeterminantLinearSystemException and friends

@@ -191,8 +191,9 @@ def test_the_default_and_quick_studies():
 
 @pytest.mark.slow
 def test_the_fixed_lag_window_stays_bounded_over_a_long_drive():
-    """600 keyframes: the window never holds more than k keyframes, and its size does not grow."""
-    from baselines.isam2 import FixedLagEstimator
+    """600 keyframes: the window never holds more than k + MARGINALISE_EVERY - 1 keyframes (the block
+    marginalisation), exactly k right after each block, and its size does not grow."""
+    from baselines.isam2 import MARGINALISE_EVERY, FixedLagEstimator
     from benchmarks.gps_model import BASELINE_GPS_SIGMA
     from benchmarks.simulate import SimulationConfig, simulate
     from fusion.sequence import PipelineConfig, run_sequence
@@ -205,7 +206,9 @@ def test_the_fixed_lag_window_stays_bounded_over_a_long_drive():
     run_sequence(estimator, scenario)
     poses = np.array([v[0] for v in estimator.variables])
     points = np.array([v[1] for v in estimator.variables])
-    assert poses.max() <= 10 and poses[-1] == 10
+    full = np.argmax(poses >= 10)  # the window has filled
+    assert poses.max() <= 10 + MARGINALISE_EVERY - 1 and poses[full:].min() >= 10
+    assert (poses[-3 * MARGINALISE_EVERY:] == 10).sum() == 3  # one update a block ends at exactly k
     third = len(points) // 3
     assert points[-third:].max() <= 1.5 * points[third:2 * third].max()
 

@@ -20,6 +20,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from ..errors import InputError, MethodError
+from ..threads import single_threaded_blas
 from .geodesy import clean_fixes, interpolate_positions
 from .estimator import Estimator, Keyframe, KeyframeReport, KeyframeStatus
 from .scenario import Scenario
@@ -148,7 +149,14 @@ def reprojection_rms(scenario: Scenario, the_map: SfMMap) -> float:
 def run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[int], None] | None = None,
                  should_stop: Callable[[], bool] | None = None) -> SequenceResult:
     """Feed every keyframe of ``scenario`` to ``estimator``; ``progress(n)`` after each, and a
-    ``should_stop()`` that returns True ends the run between two keyframes (KeyboardInterrupt)."""
+    ``should_stop()`` that returns True ends the run between two keyframes (KeyboardInterrupt). BLAS is
+    single-threaded for the run's duration (``fusion.threads``)."""
+    with single_threaded_blas():
+        return _run_sequence(estimator, scenario, progress, should_stop)
+
+
+def _run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[int], None] | None,
+                  should_stop: Callable[[], bool] | None) -> SequenceResult:
     gps = gps_at_keyframes(scenario)
     reports = []
     t0 = time.perf_counter()

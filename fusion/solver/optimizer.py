@@ -14,6 +14,7 @@ from collections.abc import Callable, Set
 
 import gtsam
 
+from ..threads import single_threaded_blas
 from .lm import SLOW_CONVERGENCE, bundle_adjust
 from .problem import FusionProblem, FusionResult, IterationRecord, residual_model
 from .strategies import Strategy
@@ -40,7 +41,8 @@ class FusionOptimizer:
         if self.result is not None:
             return None
         try:
-            record, self._x = next(self._loop)
+            with single_threaded_blas():
+                record, self._x = next(self._loop)
         except StopIteration as stop:
             self.result = stop.value
             self._x = self.result._state
@@ -72,8 +74,9 @@ def minimise(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, fixed: Set
     """x*: ``values`` moved to the minimiser of e(x) = 2 graph.error(x) by the paper's LM (Sec. 3.1),
     ``fixed`` keys held constant, until a step gains less than ``min_decrease`` (relative) or after
     ``max_iterations``. The start every strategy assumes (FusionProblem's ``x_star``)."""
-    model, state = residual_model(graph, values, frozenset(int(k) for k in fixed))
-    state, e, iterations = bundle_adjust(model, state, max_iterations, min_decrease=min_decrease)
+    with single_threaded_blas():
+        model, state = residual_model(graph, values, frozenset(int(k) for k in fixed))
+        state, e, iterations = bundle_adjust(model, state, max_iterations, min_decrease=min_decrease)
     log.info("minimise: e = %.6g after %d iterations", e, iterations)
     return model.to_values(state)
 

@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import InputError, SingularSystemError
+from ..threads import single_threaded_blas
 from .costs import Barrier, PositionConstraint, SquaredGPSDistance
 from .lm import SLOW_CONVERGENCE, lm_iterations, run_to_end
 from .models import State
@@ -57,8 +58,10 @@ class Strategy:
             raise InputError("need max_iterations >= 0, lambda_init > 0 and lambda_factor > 1")
 
     def refine(self, problem: FusionProblem) -> FusionResult:
-        """The fusion BA from x* to its end (``FusionOptimizer`` runs it one iteration at a time)."""
-        return run_to_end(self.iterations(problem))
+        """The fusion BA from x* to its end (``FusionOptimizer`` runs it one iteration at a time),
+        with single-threaded BLAS (``fusion.threads``)."""
+        with single_threaded_blas():
+            return run_to_end(self.iterations(problem))
 
     def iterations(self, problem: FusionProblem) -> Iterations:
         e_t = self.e_t_ratio * problem.e_star
