@@ -511,7 +511,10 @@ def _points_of(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
     """The point indices and positions (n, 3) of every L(p) in ``values`` (the only Point3 values)."""
     keys = np.array(values.keys(), dtype=np.uint64)
     is_point = (keys >> np.uint64(56)) == ord("l")
-    return (keys[is_point] & np.uint64((1 << 56) - 1)).astype(np.int64), gtsam.utilities.extractPoint3(values)
+    # extractPoint3 returns a row per value of any type, the Point3s first (in key order): the rest
+    # (the markov baselines' Point2 biases) are not initialised
+    xyz = gtsam.utilities.extractPoint3(values)[:int(is_point.sum())]
+    return (keys[is_point] & np.uint64((1 << 56) - 1)).astype(np.int64), xyz
 
 
 def _without_points(factors: gtsam.NonlinearFactorGraph, drop: set[int]) -> gtsam.NonlinearFactorGraph:

@@ -160,7 +160,8 @@ def format_run_summary(summary: dict, out) -> str:
     stages = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in summary["stage_median_s"].items())
     return "\n".join([
         f"{summary['run']}: {summary['keyframes']} keyframes, {summary['failures']} failures, "
-        f"written to {out}/ (trajectory.tum, trajectory.kitti, keyframes.csv, summary.json)",
+        f"written to {out}/ (trajectory.tum, trajectory.kitti, trajectory.geojson, trajectory.gpx, keyframes.csv, "
+        "summary.json)",
         f"  location error vs GPS: {stats(g)}",
         f"  location error vs ground truth: {stats(t)}",
         f"  time per keyframe: median {tk['median']:.3f} s, mean {tk['mean']:.3f} s (median stages, ms: {stages})",

@@ -65,14 +65,19 @@ def execute(tasks: Sequence[Task], jobs: int, dask_scheduler: str | None,
 
 
 def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
-    """A worker: one run, in its own process or on a Dask worker; returns its summary."""
+    """A worker: one run, in its own process or on a Dask worker; returns its summary. A method that
+    raises makes its run a counted failure with the message (``write_failure``), and the others go on."""
     from fusion.sequence.scenario import read_scenario
 
     from .program import single_threaded_blas
-    from .runner import run
+    from .runner import run, write_failure
 
     single_threaded_blas()
-    summary, _ = run(RunSpec.from_dict(spec_dict), read_scenario(scenario_dir), Path(out_dir))
+    spec, scenario = RunSpec.from_dict(spec_dict), read_scenario(scenario_dir)
+    try:
+        summary, _ = run(spec, scenario, Path(out_dir), maps=False)
+    except Exception as exc:  # a method's failure, not the study's: recorded, counted
+        summary = write_failure(spec, scenario, exc, Path(out_dir))
     return summary
 
 

@@ -11,6 +11,8 @@
                          of the measurements read
     OUT/map.npz          the final map (camera poses R, t; track, point; inlier obs_keyframe, obs_track),
                          for the image error of the final poses and points (methods with points)
+    OUT/trajectory.geojson, OUT/trajectory.gpx   the track on a map (WGS 84): the fused track with each
+                         keyframe's status and sigma_h_m, the GPS fixes, the ground truth where known
 
 Every file is written to a temporary name and renamed: an interrupted run leaves no half file, and a
 run is complete exactly when its summary.json exists.
@@ -31,6 +33,7 @@ import numpy as np
 
 from fusion.sequence import Estimator, PipelineConfig, Scenario, SequenceResult, run_sequence
 from fusion.sequence.config import ROLES
+from fusion.sequence.maps import geojson_text, gpx_text, tracks
 from fusion.sequence.run import STAGES, reprojection_rms
 from fusion.sequence.scenario import save_npz
 from fusion.sequence.sfm import SfMMap
@@ -75,7 +78,8 @@ class RunSpec:
     def name(self) -> str:
         """The run's directory: ``<method>_k<k>`` and a token per non-default option, e.g.
         ``iba_k40_warm_global_fw30``."""
-        return "_".join([f"{self.method}_k{self.k}", *self.config.name_tokens()])
+        method_name = self.method.replace("/", ".").replace(":", "-")  # a plug-in's path: one directory
+        return "_".join([f"{method_name}_k{self.k}", *self.config.name_tokens()])
 
     @property
     def label(self) -> str:
@@ -112,16 +116,37 @@ def location_stats(err: np.ndarray) -> dict:
     return {"mean": float(err.mean()), "std": float(err.std()), "max": float(err.max()), "n": int(len(err))}
 
 
-def run(spec: RunSpec, scenario: Scenario, out: Path,
-        progress: Callable[[int], None] | None = None) -> tuple[dict, SequenceResult]:
+def run(spec: RunSpec, scenario: Scenario, out: Path, progress: Callable[[int], None] | None = None,
+        maps: bool = True) -> tuple[dict, SequenceResult]:
     """Run ``spec`` on ``scenario`` and write OUT/{trajectory.tum, trajectory.kitti, keyframes.csv,
-    summary.json}; returns the summary and the result. A signal stops it between two keyframes
-    (nothing written)."""
+    summary.json} (and with ``maps`` trajectory.geojson, trajectory.gpx); returns the summary and the
+    result. A signal stops it between two keyframes (nothing written)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with program.during_run():
         result = run_sequence(make_estimator(spec, scenario), scenario, progress, program.stop_requested)
-    return write_run(spec, scenario, result, out), result
+    return write_run(spec, scenario, result, out, maps), result
+
+
+def write_failure(spec: RunSpec, scenario: Scenario, error: BaseException, out: Path) -> dict:
+    """summary.json of a run whose method raised (a plug-in's bug, a smoother that cannot be
+    rebuilt): the run is done, a counted failure with the message and no positions (the study goes
+    on with the other runs)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    message = " ".join(f"{type(error).__name__}: {error}".split())[:500]
+    nothing = {"mean": None, "std": None, "max": None, "n": 0}
+    summary = {
+        "run": spec.name, "spec": spec.to_dict(), "error": message,
+        "location_error_gps_m": nothing, "location_error_gt_m": nothing,
+        "time_per_keyframe_s": {"median": None, "mean": None, "max": None}, "stage_median_s": {}, "wall_s": None,
+        "keyframes": int(scenario.measurements.n_keyframes), "failures": int(scenario.measurements.n_keyframes),
+        "statuses": {}, "registrations": [], "measurements_hash": measurements_hash(scenario),
+        "reprojection_rms_px": None, "rejected_step_fraction": None, "versions": versions(),
+    }
+    atomic_write(out / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"))
+    log.warning("%s failed: %s", spec.name, message)
+    return summary
 
 
 def rejected_step_fraction(rows) -> float | None:
@@ -131,8 +156,9 @@ def rejected_step_fraction(rows) -> float | None:
     return float(rows["rejected_steps"].sum() / tried) if tried else None
 
 
-def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Path) -> dict:
-    """The four files of a run, with its errors against the GPS and the ground truth."""
+def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Path, maps: bool = True) -> dict:
+    """The files of a run, with its errors against the GPS and the ground truth (``maps``: the track
+    as GeoJSON and GPX too; a study's runs leave them out)."""
     positions = result.trajectory.positions
     truth = scenario.keyframe_groundtruth()
     truth = np.full_like(positions, np.nan) if truth is None else truth.positions
@@ -158,6 +184,13 @@ def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Pa
         m = result.map
         save_npz(out / "map.npz", R=m.R, t=m.t, track=m.track, point=m.point, obs_keyframe=m.obs_keyframe,
                  obs_track=m.obs_track)  # (written atomically too)
+    if maps:
+        lines = tracks(scenario.origin, spec.method, result.trajectory.t, positions, list(rows["status"]),
+                       rows["sigma_h_m"].to_numpy(), scenario.gps_t, scenario.gps_local(),
+                       None if scenario.groundtruth is None else truth)
+        atomic_write(out / "trajectory.geojson", lambda p: p.write_text(geojson_text(scenario.origin, lines)))
+        atomic_write(out / "trajectory.gpx", lambda p: p.write_text(gpx_text(scenario.origin, lines,
+                                                                                 f"gpsfusion {spec.name}")))
     atomic_write(out / "trajectory.tum", lambda p: write_tum(p, result.trajectory))
     atomic_write(out / "trajectory.kitti", lambda p: write_kitti(p, result.trajectory))
     atomic_write(out / "keyframes.csv", lambda p: rows.to_csv(p, index=False, float_format="%.6f"))

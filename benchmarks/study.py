@@ -256,17 +256,18 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
         for label, spec in specs(config):
             s = summaries[runs[spec.name]]
             g, t = s["location_error_gps_m"], s["location_error_gt_m"]
-            keyframes = pd.read_csv(runs[spec.name] / "keyframes.csv")
+            failed = "error" in s  # the method raised: a counted failure, no positions
+            keyframes = None if failed else pd.read_csv(runs[spec.name] / "keyframes.csv")
             map_resets = int(s["statuses"].get("map-reset", 0))
             rows.append({
                 "drive": w.drive, "seed": w.seed, "method": label, "k": spec.k,
                 "m_gps": g["mean"], "sigma_gps": g["std"], "max_gps": g["max"],
                 "m_gt": t["mean"], "sigma_gt": t["std"], "max_gt": t["max"],
-                "gt_ratio_to_gps": t["mean"] / gps_m_gt if gps_m_gt else np.nan,
-                "image_ratio": final_image_ratio(scenario, sfm_map, read_map(runs[spec.name])),
-                "image_ratio_window": _window_ratio(runs, spec, keyframes),
+                "gt_ratio_to_gps": t["mean"] / gps_m_gt if gps_m_gt and t["mean"] is not None else np.nan,
+                "image_ratio": np.nan if failed else final_image_ratio(scenario, sfm_map, read_map(runs[spec.name])),
+                "image_ratio_window": np.nan if failed else _window_ratio(runs, spec, keyframes),
                 "failures": s["failures"], "map_resets": map_resets,
-                "diverged": bool(map_resets > 0 or (t["max"] is not None and t["max"] > DIVERGED_M)),
+                "diverged": bool(failed or map_resets > 0 or (t["max"] is not None and t["max"] > DIVERGED_M)),
                 "rejected": int(s["statuses"].get("rejected", 0)),
                 "wall_s": s["wall_s"], "time_per_keyframe_median_s": s["time_per_keyframe_s"]["median"],
                 "update_flatness": _flatness(s.get("update_seconds"), spec.k),
@@ -274,6 +275,7 @@ def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summarie
                 "rejected_step_fraction": s.get("rejected_step_fraction"),
                 "final_pass_s": (s.get("final_pass") or {}).get("seconds"),
                 "keyframes": s["keyframes"], "measurements_hash": s["measurements_hash"],
+                "error": s.get("error", ""),
             })
     return pd.DataFrame(rows)
 
