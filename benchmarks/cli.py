@@ -175,7 +175,7 @@ def cmd_reproduce(args) -> None:
 
     config = ReproduceConfig.from_dict(load_toml(args.config) if args.config else {})
     config = replace(config, options=replace(config.options, **options_of(args)))
-    jobs = args.jobs or max(1, os.cpu_count() or 1)
+    jobs = _jobs(args.jobs)
     t0 = time.perf_counter()
     written = reproduce(args.out, config, args.scenario, args.quick, jobs, args.dask_scheduler,
                         report=lambda line: print(line, flush=True))
@@ -207,13 +207,22 @@ def cmd_study(args) -> None:
         raise InputError(f"--k: expected window sizes K[,K...], got {args.k!r}") from None
     config = load_study_config(args.config, args.quick, args.seeds, names(args.drives, "drives"),
                                names(args.methods, "methods"), k)
-    jobs = args.jobs or max(1, os.cpu_count() or 1)
+    jobs = _jobs(args.jobs)
     t0 = time.perf_counter()
     with _progress("runs") as bar:  # on a terminal a bar, otherwise a line per finished run
         written = study(args.out, config, jobs, args.dask_scheduler, report=lambda line: print(line, flush=True),
                         progress=bar if bar.bar is not None else None, data=args.data)
     print(f"study finished in {time.perf_counter() - t0:.0f} s; wrote to {args.out}/: {', '.join(written)}, "
           f"worlds/<drive>-s<seed>/ and runs/<drive>-s<seed>/<run>/")
+
+
+def _jobs(jobs: int | None) -> int:
+    """--jobs: the number of parallel runs (default: the cores)."""
+    if jobs is None:
+        return max(1, os.cpu_count() or 1)
+    if jobs < 1:
+        raise InputError(f"--jobs must be at least 1 (parallel runs), got {jobs}")
+    return jobs
 
 
 def cmd_check(args) -> None:

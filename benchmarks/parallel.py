@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fusion import InputError
+
 from .runner import FUSION_METHODS, RunSpec
 
 
@@ -33,9 +35,9 @@ def execute(tasks: Sequence[Task], jobs: int, dask_scheduler: str | None,
     if not tasks:
         return
     if dask_scheduler:
-        from dask.distributed import Client, as_completed as dask_completed
+        from dask.distributed import as_completed as dask_completed
 
-        with Client(dask_scheduler) as client:
+        with dask_client(dask_scheduler) as client:
             def submit(t: Task):
                 return client.submit(t.function, *t.args, pure=False, key=f"gpsfusion-{t.label}")
 
@@ -62,6 +64,23 @@ def execute(tasks: Sequence[Task], jobs: int, dask_scheduler: str | None,
                         futures[pool.submit(follow.function, *follow.args)] = follow
         finally:  # on an interrupt or an error, the queued tasks are dropped; the running ones end
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+DASK_TIMEOUT = 10.0  # s to reach a scheduler
+
+
+def dask_client(address: str):
+    """A client of the Dask scheduler at ``address``; InputError (one line) if none answers."""
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise InputError("--dask-scheduler needs dask's distributed package: pip install 'gps-sfm-fusion[dask]'") from None
+    try:
+        return Client(address, timeout=f"{DASK_TIMEOUT:g}s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise InputError(f"no Dask scheduler answers at {address} within {DASK_TIMEOUT:g} s ({type(exc).__name__}); "
+                         f"start one with `dask scheduler`, and workers with the package installed with "
+                         f"`dask worker {address}`") from None
 
 
 def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
