@@ -61,6 +61,7 @@ def cmd_simulate(args) -> None:
             "kitti00": lambda: datasets.kitti00_scenario(low_cost_gps=False, data=args.data),
             "kitti00-lowcost": lambda: datasets.kitti00_scenario(low_cost_gps=True, seed=config.seed, data=args.data),
             "kitti06-images": lambda: datasets.kitti06_images_scenario(seed=config.seed, data=args.data)[0],
+            "kitti-raw": lambda: _kitti_raw(args.data, config.seed, args.gps_noise),
             "comma2k19": lambda: datasets.comma2k19_scenario(config, data=args.data),
         }[args.dataset]()
     else:
@@ -105,11 +106,16 @@ def cmd_run(args) -> None:
     from .runner import RunSpec, run
 
     spec = RunSpec.of(args.method, **options_of(args))
+    if (args.calib or args.gps) and args.images is None:
+        raise InputError("--calib and --gps go with --images (a scenario directory has its own)")
     if args.images is not None:
         scenario, fps = _image_scenario(args, spec.config.seed)
+    elif args.kitti_raw is not None:
+        from fusion.sequence.scenario import write_scenario
+
+        scenario = _kitti_raw(args.kitti_raw, spec.config.seed, args.gps_noise)
+        write_scenario(args.out / "scenario", scenario)
     else:
-        if args.calib or args.gps:
-            raise InputError("--calib and --gps go with --images (a scenario directory has its own)")
         scenario = read_scenario(args.scenario)
     with _progress("keyframes", scenario.measurements.n_keyframes) as progress:
         summary, result = run(spec, scenario, args.out, progress)
@@ -125,6 +131,16 @@ def cmd_run(args) -> None:
                  title=f"{args.method}: fused trajectory and GPS", markers=True)
         print(f"  also trajectory_latlon.csv, topview.png and the scenario in {args.out}/scenario/ "
               f"(front end {fps:.1f} images/s)")
+
+
+def _kitti_raw(drive: Path | None, seed: int, gps_noise: str):
+    """A KITTI raw drive folder as a scenario (its images through the front end, with a progress bar)."""
+    from .datasets import kitti_raw_scenario
+
+    if drive is None:
+        raise InputError("--dataset kitti-raw needs --data DRIVE_DIR (a KITTI raw YYYY_MM_DD_drive_NNNN_sync folder)")
+    with _progress("images") as progress:
+        return kitti_raw_scenario(drive, seed=seed, gps_noise=gps_noise, progress=progress)[0]
 
 
 def _image_scenario(args, seed: int):
@@ -311,11 +327,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--config", type=Path, help="TOML overriding the default 'paper' scenario")
     sim.add_argument("--trajectory", type=Path, help="drive along this trajectory instead of the route")
     sim.add_argument("--trajectory-format", choices=["tum", "kitti", "latlon"], default="tum")
-    sim.add_argument("--dataset", choices=["kitti00", "kitti00-lowcost", "kitti06-images", "comma2k19"],
+    sim.add_argument("--dataset", choices=["kitti00", "kitti00-lowcost", "kitti06-images", "comma2k19", "kitti-raw"],
                      help="real data: KITTI-00 features with their GPS (or low-cost GPS), the 51 KITTI-06 "
-                          "images through the front end, or the comma2k19 minute")
+                          "images through the front end, the comma2k19 minute, or a KITTI raw drive (--data "
+                          "DRIVE_DIR: docs/kitti_raw.md)")
     sim.add_argument("--data", type=Path, help="the real data for --dataset (default: $GPSFUSION_DATA, else "
-                     "the repository's data/)")
+                     "the repository's data/; for kitti-raw the drive's *_sync folder)")
+    sim.add_argument("--gps-noise", choices=["lowcost", "none"], default="lowcost",
+                     help="kitti-raw: the OXTS fixes degraded by the low-cost model at 1 Hz (seeded), or as they are")
     sim.add_argument("--seed", type=int)
     sim.add_argument("--faults", type=Path, help="TOML of injected faults (benchmarks/faults.py)")
     sim.add_argument("--out", type=Path, required=True)
@@ -327,9 +346,14 @@ def build_parser() -> argparse.ArgumentParser:
     source = run.add_mutually_exclusive_group(required=True)
     source.add_argument("--scenario", type=Path, help="a scenario directory (gpsfusion simulate)")
     source.add_argument("--images", type=Path, help="a directory of frames (sorted by name) or a video file")
+    source.add_argument("--kitti-raw", type=Path, metavar="DRIVE_DIR",
+                        help="a KITTI raw YYYY_MM_DD_drive_NNNN_sync folder (docs/kitti_raw.md); the scenario is "
+                             "written to OUT/scenario/")
     run.add_argument("--calib", type=Path, help="with --images: TOML with fx, fy, cx, cy[, distortion], or KITTI calib.txt")
     run.add_argument("--gps", type=Path, help="with --images: the GPS log")
     run.add_argument("--gps-format", choices=["csv", "nmea", "gpx"], help="default: from the file name (csv)")
+    run.add_argument("--gps-noise", choices=["lowcost", "none"], default="lowcost",
+                     help="with --kitti-raw: the OXTS fixes degraded by the low-cost model at 1 Hz (seeded), or as they are")
     run.add_argument("--fps", type=float, help="frame rate of --images (default: the video's own)")
     run.add_argument("--start-time", type=float, help="time of the first frame in the GPS log's clock "
                      "(POSIX s for NMEA / GPX; default: the first fix)")

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import replace
+import re
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import gtsam
@@ -29,7 +30,7 @@ from fusion.sequence.inputs import frame_times, image_scenario, open_frames, rea
 from fusion.sequence.registration import fit_heading_scale
 from fusion.sequence.scenario import Measurements, Scenario
 from fusion.sequence.sfm import MAX_TRACK_VIEWS, split_tracks
-from fusion.sequence.trajectory import Trajectory, from_positions, read_kitti_poses
+from fusion.sequence.trajectory import R_BODY_CAMERA, Trajectory, from_positions, read_kitti_poses
 
 from .gps_model import GPSModel, simulate_gps
 from .simulate import SimulationConfig, simulate
@@ -170,3 +171,91 @@ def kitti06_images_scenario(seed: int = 2011, data: Path | None = None, config: 
     scenario, fps = image_scenario(frames, calibration, gps, times, config or FrontEndConfig(), seed=seed,
                                    progress=progress, groundtruth=gt, origin=KITTI00_ORIGIN)
     return replace(scenario, config={**scenario.config, "gps": "low-cost model on top of ground truth, 1 Hz"}), fps
+
+
+# --- KITTI raw drives ---------------------------------------------------------------------------------
+# The public KITTI raw drives of the odometry sequences (the odometry devkit's readme): sequence ->
+# (date, drive, first frame, last frame). E.g. sequence 06 is 2011_09_30_drive_0020, frames 0-1100.
+KITTI_RAW_OF_ODOMETRY = {
+    "00": ("2011_10_03", "0027", 0, 4540), "01": ("2011_10_03", "0042", 0, 1100),
+    "02": ("2011_10_03", "0034", 0, 4660), "03": ("2011_09_26", "0067", 0, 800),
+    "04": ("2011_09_30", "0016", 0, 270), "05": ("2011_09_30", "0018", 0, 2760),
+    "06": ("2011_09_30", "0020", 0, 1100), "07": ("2011_09_30", "0027", 0, 1100),
+    "08": ("2011_09_30", "0028", 1100, 5170), "09": ("2011_09_30", "0033", 0, 1590),
+    "10": ("2011_09_30", "0034", 0, 1200),
+}
+KITTI_CAMERAS = {"image_00": 0, "image_02": 2}  # the left grey and the left colour camera
+
+
+def _kitti_times(path: Path) -> np.ndarray:
+    """POSIX seconds of a KITTI timestamps.txt ("2011-09-30 12:40:12.123456789" a line). Read here,
+    not by pykitti, which reads the OXTS unit's timestamps only (to microseconds), not a camera's."""
+    try:
+        stamps = pd.to_datetime(pd.read_csv(path, header=None)[0], format="%Y-%m-%d %H:%M:%S.%f")
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        raise InputError(f"{path}: not a KITTI timestamps.txt ({str(exc).splitlines()[0]})") from None
+    return (stamps.astype("int64").to_numpy() / 1e9).astype(float)
+
+
+def _oxts_rotations(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """IMU-to-world rotations (ENU) of OXTS packets: R = Rz(yaw) Ry(pitch) Rx(roll) (KITTI's dataformat.txt)."""
+    return Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll])).as_matrix()
+
+
+def kitti_raw_scenario(drive: Path, seed: int = 0, gps_noise: str = "lowcost", camera: str = "image_00",
+                       progress=None) -> tuple[Scenario, float]:
+    """A KITTI raw ``YYYY_MM_DD_drive_NNNN_sync`` folder (its date folder holding the calibration
+    files) as a scenario: the camera's images through the front end, at the camera's own timestamps;
+    the ground truth from the OXTS unit (its pose carried to the camera by the calibration); the GPS
+    the OXTS fixes at the camera (``gps_noise="none"``: the RTK fixes at 10 Hz) or those degraded by
+    the low-cost model at 1 Hz (``"lowcost"``, seeded). pykitti reads the OXTS packets and the
+    calibration. Also returns the front end's images per second."""
+    import pykitti
+
+    drive = Path(drive)
+    match = re.fullmatch(r"(\d{4}_\d{2}_\d{2})_drive_(\d{4})_sync", drive.name)
+    if match is None or not drive.is_dir():
+        raise InputError(f"{drive}: not a KITTI raw drive folder (YYYY_MM_DD_drive_NNNN_sync)")
+    date, number = match.groups()
+    if drive.parent.name != date:
+        raise InputError(f"{drive}: a KITTI raw drive folder sits in its date folder {date}/ (with the calibration)")
+    if camera not in KITTI_CAMERAS:
+        raise InputError(f"camera {camera!r}: choose {' or '.join(KITTI_CAMERAS)}")
+    if gps_noise not in ("lowcost", "none"):
+        raise InputError(f"--gps-noise must be lowcost or none, got {gps_noise!r}")
+    try:
+        raw = pykitti.raw(str(drive.parent.parent), date, number)
+    except (OSError, KeyError, ValueError) as exc:
+        raise InputError(f"{drive}: unreadable KITTI raw data or calibration ({type(exc).__name__}: {exc})") from None
+    if not raw.oxts:
+        raise InputError(f"{drive / 'oxts' / 'data'}: no OXTS packets")
+    index = KITTI_CAMERAS[camera]
+    K, T_cam_imu = getattr(raw.calib, f"K_cam{index}"), getattr(raw.calib, f"T_cam{index}_imu")
+    frames = open_frames(drive / camera / "data")
+    times = _kitti_times(drive / camera / "timestamps.txt")
+    if len(times) != frames.count:
+        raise InputError(f"{drive / camera}: {frames.count} images for {len(times)} timestamps")
+    packets = np.array([o.packet[:6] for o in raw.oxts])  # lat, lon, alt, roll, pitch, yaw
+    oxts_t = _kitti_times(drive / "oxts" / "timestamps.txt")
+    origin = LocalFrame(float(packets[0, 0]), float(packets[0, 1]), float(packets[0, 2]))
+    R_imu = _oxts_rotations(*packets[:, 3:6].T)
+    t_imu = origin.to_local(packets[:, 0], packets[:, 1], packets[:, 2])
+    T_imu_cam = np.linalg.inv(T_cam_imu)
+    R_cam = R_imu @ T_imu_cam[:3, :3]
+    t_cam = t_imu + np.einsum("nij,j->ni", R_imu, T_imu_cam[:3, 3])
+    truth = Trajectory(oxts_t, t_cam, Rotation.from_matrix(R_cam @ R_BODY_CAMERA.T))
+    if gps_noise == "none":
+        fix_t, fix_xyz = oxts_t, t_cam
+        gps_config = "OXTS (RTK) at the camera, 10 Hz"
+    else:
+        model = GPSModel()
+        fix_t = np.arange(oxts_t[0], oxts_t[-1] + 1e-9, 1.0 / model.rate)
+        fix_xyz = truth.position_at(fix_t) + model.errors(fix_t, np.random.default_rng(seed))
+        fix_xyz[:, 2] = 0.0  # a 2D receiver: the local frame's height
+        gps_config = asdict(model)
+    lat, lon, alt = origin.to_geodetic(fix_xyz)
+    gps = pd.DataFrame({"t": fix_t, "lat": lat, "lon": lon, "alt": alt})
+    calibration = Calibration(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    scenario, fps = image_scenario(frames, calibration, gps, times, seed=seed, progress=progress,
+                                   groundtruth=truth, origin=origin)
+    return replace(scenario, config={**scenario.config, "kitti_raw": drive.name, "camera": camera, "gps": gps_config}), fps
