@@ -24,9 +24,9 @@ GPS (``baseline_gps``): ``white``, one ``GPSFactor`` per keyframe at the GPS int
 time, sigma the GPS model's stationary error, as a user who takes the receiver's error for white
 would; ``markov``, each fix once at its own time, the camera centre interpolated between the two
 keyframes around it plus a horizontal bias b equal to the fix up to the white noise
-(``gps_fix_factor``), and the bias a Gauss-Markov chain, one variable per fix
-(``BetweenFactorPoint2`` with the discretised process noise, a ``PriorFactorPoint2`` of its stationary
-deviation on the first); the height keeps the white sigma."""
+(``gps_fix_factor``), and the bias a Gauss-Markov chain, one variable per fix (``gauss_markov_factor``
+with the discretised process noise, a ``PriorFactorPoint2`` of its stationary deviation on the
+first); the height keeps the white sigma."""
 
 from __future__ import annotations
 
@@ -50,6 +50,10 @@ MIN_ANGLE_DEG = 2.0  # points enter the graph with three views and this triangul
 POINT_ANCHOR_SIGMA = 100.0  # m: a prior on each point at its triangulation, too weak to bias it
 MOTION_PRIOR_SIGMAS = (0.1, 10.0)  # rad, m: between consecutive keyframes; negligible next to the images
 FIRST_POSE_SIGMAS = (0.01, 1.0)  # rad, m: the prior on the first keyframe of the first update (gauge)
+# With the GPS modelled as it is (markov), its information is honest, and a tight prior on the first
+# keyframe would hold the registration's heading (made over 10 m of GPS: off by up to 20 degrees,
+# docs/facts.md) against it: the prior is then the registration's own uncertainty.
+FIRST_POSE_SIGMAS_MARKOV = (0.3, 10.0)
 MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fails
 # The fixed-lag window marginalises what left it in blocks of this many keyframes: GTSAM's
 # IncrementalFixedLagSmoother re-eliminates most of the window whenever it marginalises (0.2-0.4 s an
@@ -88,8 +92,8 @@ class _Smoother:
         self.point_anchor = gtsam.noiseModel.Isotropic.Sigma(3, POINT_ANCHOR_SIGMA)
         self.motion_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, MOTION_PRIOR_SIGMAS[0]),
                                                                    np.full(3, MOTION_PRIOR_SIGMAS[1])])
-        self.first_pose_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, FIRST_POSE_SIGMAS[0]),
-                                                                       np.full(3, FIRST_POSE_SIGMAS[1])])
+        first = FIRST_POSE_SIGMAS_MARKOV if config.baseline_gps == "markov" else FIRST_POSE_SIGMAS
+        self.first_pose_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, first[0]), np.full(3, first[1])])
         self.in_graph_points: set[int] = set()
         self.started = False
         self.update_seconds: list[float] = []
@@ -163,7 +167,7 @@ class _Smoother:
                 graph.add(gtsam.PriorFactorPoint2(key, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, noise.sigma_markov)))
             else:
                 phi = np.exp(-(t - self._last_bias[1]) / noise.tau)
-                graph.add(gtsam.BetweenFactorPoint2(self._last_bias[0], key, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(
+                graph.add(gauss_markov_factor(self._last_bias[0], key, phi, gtsam.noiseModel.Isotropic.Sigma(
                     2, noise.sigma_markov * np.sqrt(max(1.0 - phi**2, 1e-12)))))
             w = float(np.clip((t - t0) / (t1 - t0), 0.0, 1.0)) if t1 > t0 else 1.0
             graph.add(gps_fix_factor([X(k - 1), X(k)], [1.0 - w, w], key, np.array([x, y, z]), self.fix_noise))
@@ -481,6 +485,21 @@ class FixedLagEstimator(_Smoother):
 
     def _estimated_points(self) -> set[int]:
         return self.estimated
+
+
+def gauss_markov_factor(previous: int, key: int, phi: float, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+    """The Gauss-Markov step of the GPS bias, b_k - phi b_(k-1) = w (Point2 variables). GTSAM's
+    ``BetweenFactorPoint2`` is the random walk phi = 1, whose bias drifts without bound; hence a
+    ``CustomFactor`` (linear; its Jacobians tested against numerical ones)."""
+    phi = float(phi)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        keys = this.keys()
+        if H is not None:
+            H[0], H[1] = -phi * np.eye(2), np.eye(2)
+        return values.atPoint2(keys[1]) - phi * values.atPoint2(keys[0])
+
+    return gtsam.CustomFactor(noise, [previous, key], error)
 
 
 def gps_fix_factor(pose_keys: list[int], weights: list[float], bias_key: int, fix: np.ndarray,

@@ -134,3 +134,27 @@ def test_the_gps_fix_factor_jacobians_equal_numerical_ones():
                 v.update(key, values.atPoint2(key) + sign * delta)
         numerical = (factor.unwhitenedError(moved[0]) - factor.unwhitenedError(moved[1])) / (2 * h)
         np.testing.assert_allclose(jacobians[:, column], numerical, atol=1e-6)
+
+
+def test_the_gauss_markov_factor_is_the_bias_step():
+    """b_k - phi b_(k-1): its error, and its Jacobians against central differences."""
+    import gtsam
+    from gtsam.symbol_shorthand import B
+
+    from baselines.isam2 import gauss_markov_factor
+
+    values = gtsam.Values()
+    values.insert(B(0), np.array([1.0, -2.0]))
+    values.insert(B(1), np.array([0.5, 0.3]))
+    factor = gauss_markov_factor(B(0), B(1), 0.9, gtsam.noiseModel.Unit.Create(2))
+    np.testing.assert_allclose(factor.unwhitenedError(values), [0.5 - 0.9, 0.3 + 1.8], atol=1e-12)
+    jacobian = factor.linearize(values).jacobian()[0]
+    h = 1e-6
+    for column, (key, index) in enumerate([(B(0), 0), (B(0), 1), (B(1), 0), (B(1), 1)]):
+        moved = [gtsam.Values(values), gtsam.Values(values)]
+        for sign, v in zip((1.0, -1.0), moved):
+            delta = np.zeros(2)
+            delta[index] = sign * h
+            v.update(key, values.atPoint2(key) + delta)
+        numerical = (factor.unwhitenedError(moved[0]) - factor.unwhitenedError(moved[1])) / (2 * h)
+        np.testing.assert_allclose(jacobian[:, column], numerical, atol=1e-8)
