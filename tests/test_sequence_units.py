@@ -95,14 +95,14 @@ def test_warm_damping_starts_from_the_last_accepted_lambda():
     from fusion import EBA
 
     pipeline = FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig(damping="warm"))
-    assert pipeline._strategy(None) == EBA()
+    assert pipeline._strategy() == EBA()
     pipeline._lambda = 1e-9
-    assert pipeline._strategy(None).lambda_init == 1e-6
+    assert pipeline._strategy().lambda_init == 1e-6
     pipeline._lambda = 1e-4
-    assert pipeline._strategy(None) == EBA(lambda_init=1e-4)
+    assert pipeline._strategy() == EBA(lambda_init=1e-4)
     paper = FusionPipeline(Calibration(400.0, 400.0, 320.0, 176.0), EBA(), PipelineConfig())
     paper._lambda = 1e-4
-    assert paper._strategy(None) == EBA()
+    assert paper._strategy() == EBA()
     with pytest.raises(FusionError, match="--damping must be one of 'paper', 'warm', got 'hot'"):
         PipelineConfig(damping="hot")
 

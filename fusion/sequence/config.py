@@ -91,8 +91,9 @@ class PipelineConfig:
         "bias and the SfM's drift gives (the fixes at their times, counted once), and the global pass's the "
         "smoothed position (beyond the paper; docs/methods.md)", roles=("fusion",))
     image_bound: Literal["paper", "statistical"] = option(
-        "paper", "statistical: e_t = the 99 %% quantile of the truth's e, sigma^2 chi2(m) with sigma^2 = e(x*) / "
-        "(m - n) (m residuals, n unknowns), instead of 1.05^2 e(x*) (beyond the paper)", roles=("fusion",))
+        "paper", "statistical: the global pass's e_t = the 99 %% quantile of the truth's e, sigma^2 chi2(m) with "
+        "sigma^2 = e(x*) / (m - n) (m residuals, n unknowns), instead of 1.05^2 e(x*); the windows keep the "
+        "paper's, which the tracking rests on (beyond the paper)", roles=("fusion",), requires=("final", "global"))
     baseline_gps: Literal["white", "markov"] = option(
         "white", "markov: the baselines take each fix once at its time, with the Gauss-Markov bias as a state "
         "(iSAM2: a chain of bias variables; the EKF: an augmented state); white: a GPS factor per keyframe, "

@@ -33,10 +33,13 @@ from scipy.stats import chi2
 
 from ..errors import InvalidProblemError
 
-# a fix whose innovation is beyond this chi-square quantile (2 dof) is refused, unless the filter has
-# refused more than GATE_PATIENCE fixes in a row (then the GPS, not the motion, is believed)
+# a fix whose innovation is beyond this chi-square quantile (2 dof) is refused (a multipath jump),
+# unless the filter has refused GATE_PATIENCE fixes in a row: then the GPS, not the motion, is believed
+# and the filter re-acquires it, its position, heading and scale deviations widened by REACQUIRE (m,
+# rad, log-scale): a monocular SfM's scale can run off faster than its random walk says
 GATE = chi2.ppf(0.999, 2)
-GATE_PATIENCE = 10
+GATE_PATIENCE = 5
+REACQUIRE = (10.0, 0.2, 0.3)
 
 P, THETA, SCALE, B = slice(0, 2), 2, 3, slice(4, 6)
 
@@ -159,6 +162,11 @@ class DriftFilter:
         S_inv = np.linalg.inv(S)
         distance = np.einsum("ni,nij,nj->n", y, S_inv, y)
         take = (distance <= GATE) | (self.refused >= GATE_PATIENCE) if gate else np.ones(self.n, bool)
+        lost = take & (self.refused >= GATE_PATIENCE)  # the motion, not the GPS, went wrong: re-acquire
+        if lost.any():
+            self.P[lost] += np.diag([REACQUIRE[0] ** 2] * 2 + [REACQUIRE[1] ** 2, REACQUIRE[2] ** 2, 0.0, 0.0])
+            S = H @ self.P @ H.T + self.noise.sigma_white**2 * np.eye(2)
+            S_inv = np.linalg.inv(S)
         K = self.P @ H.T @ S_inv  # (n, 6, 2)
         x = self.x + np.einsum("nij,nj->ni", K, y)
         I_KH = np.eye(6) - K @ H

@@ -254,7 +254,7 @@ class FusionPipeline(FrontEnd):
         pull = np.zeros(3)
         try:
             problem = self._problem(window, x_star, e_star, j, gps)
-            result = self._strategy(problem).refine(problem)
+            result = self._strategy().refine(problem)
         except FusionError as exc:
             log.warning("keyframe %d: fusion failed: %s", j, exc)
             report.status = KeyframeStatus.FUSION_FAILED
@@ -299,16 +299,13 @@ class FusionPipeline(FrontEnd):
         return FusionProblem._from_arrays(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm,
                                           e_star=e_star)
 
-    def _strategy(self, problem: FusionProblem) -> Strategy:
+    def _strategy(self) -> Strategy:
         """The paper's strategy, or ("warm" damping) one whose lambda starts from the last accepted
         lambda of the previous fusion, clamped to [1e-6, 1e2]: It_max = 4 is then not spent on steps
-        that a window like the previous one rejects (beyond the paper); with the statistical image
-        bound, its e_t for this problem (``FusionProblem.statistical_bound``)."""
+        that a window like the previous one rejects (beyond the paper)."""
         strategy = self.strategy
         if self.config.damping == "warm" and self._lambda is not None:
             strategy = replace(strategy, lambda_init=float(np.clip(self._lambda, WARM_LAMBDA[0], WARM_LAMBDA[1])))
-        if self.config.image_bound == "statistical":
-            strategy = replace(strategy, e_t_ratio=problem.statistical_bound())
         return strategy
 
     def _uncertainty(self, report: KeyframeReport, window: MapWindow, x, j: int) -> None:
