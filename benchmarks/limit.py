@@ -338,6 +338,11 @@ def main(argv: list[str] | None = None) -> None:
               f"{row.worlds} worlds, x the GPS's error): smoother {row.smoother_limit:.3f}, filter {row.filter_limit:.3f}")
     print(fit.pivot(index="drive", columns="horizon_s", values=["measured_shape_rms_m", "modelled_shape_rms_m"])
           .round(2).to_string())
+    if (args.study / "study.json").exists():  # the study's report shows the limits beside its methods
+        from .study import rewrite_report
+
+        rewrite_report(args.study)
+        written.append(args.study / "report.md")
     print(f"wrote {', '.join(str(p) for p in written)}")
 
 

@@ -73,6 +73,11 @@ class StudyConfig:
     sigma_sweep: tuple[float, ...] = (0.5, 2.0, 4.0)
     sweep_drives: tuple[str, ...] = ("quick", "kitti07")
     sweep_seeds: int = 3
+    # one world's result is itself a random draw: the first ``replicate_seeds`` worlds of each drive run
+    # ``replicate_methods`` again on ``replicates`` copies whose pixels differ by rounding (replicates.csv)
+    replicates: int = 0
+    replicate_seeds: int = 1
+    replicate_methods: tuple[str, ...] = ()
     bootstrap_resamples: int = 9999
     drive: dict = field(default_factory=dict)  # name -> Drive
     quick: dict = field(default_factory=dict)  # what --quick overrides
@@ -82,7 +87,8 @@ class StudyConfig:
         strings, numbers = list_of(str), list_of(float)
         config = dataclass_from_dict(cls, data, where, {
             "drives": strings, "methods": strings, "k": list_of(int), "sigma_sweep": numbers,
-            "sweep_drives": strings, "drive": _drives, "quick": lambda v, w: _table(v, w)})
+            "sweep_drives": strings, "replicate_methods": strings, "drive": _drives,
+            "quick": lambda v, w: _table(v, w)})
         config.validate(where)
         return config
 
@@ -142,10 +148,26 @@ def _as_dict(config: StudyConfig) -> dict:
 class World:
     drive: str
     seed: int
+    replicate: int = 0  # > 0: the world's pixels perturbed by rounding (``perturbed``)
 
     @property
     def name(self) -> str:
-        return f"{self.drive}-s{self.seed}"
+        return f"{self.drive}-s{self.seed}" + (f"-r{self.replicate}" if self.replicate else "")
+
+
+def replicate_specs(config: StudyConfig) -> list[tuple[World, RunSpec]]:
+    """The replicate worlds' runs: ``replicate_methods`` at the first k."""
+    return [(World(d, s, r), run_spec(m, config.k[0])) for s in range(1, config.replicate_seeds + 1)
+            for d in config.drives for r in range(1, config.replicates + 1) for m in config.replicate_methods]
+
+
+def perturbed(scenario, replicate: int):
+    """The scenario with every pixel moved by a few units of its last place (a relative 2^-52 times
+    a standard normal draw seeded by the replicate): inputs that differ only by rounding."""
+    m = scenario.measurements
+    rng = np.random.default_rng([scenario.seed, replicate])
+    uv = m.obs_uv * (1.0 + np.finfo(float).eps * rng.standard_normal(m.obs_uv.shape))
+    return replace(scenario, measurements=replace(m, obs_uv=uv))
 
 
 def worlds(config: StudyConfig) -> list[World]:
@@ -188,8 +210,9 @@ def sweep_specs(config: StudyConfig) -> list[tuple[World, RunSpec]]:
 
 
 # --- worlds ------------------------------------------------------------------------------------------
-def simulate_world(drive: dict, seed: int, directory: str, data: str | None) -> str:
-    """A worker: the world's scenario, written to a temporary directory and renamed (all or nothing)."""
+def simulate_world(drive: dict, seed: int, directory: str, data: str | None, replicate: int = 0) -> str:
+    """A worker: the world's scenario (a replicate: perturbed by rounding), written to a temporary
+    directory and renamed (all or nothing)."""
     from fusion.sequence.trajectory import read_kitti_poses
 
     from .datasets import data_root
@@ -208,7 +231,8 @@ def simulate_world(drive: dict, seed: int, directory: str, data: str | None) -> 
     target = Path(directory)
     tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    write_scenario(tmp, simulate(config, trajectory=trajectory))
+    scenario = simulate(config, trajectory=trajectory)
+    write_scenario(tmp, perturbed(scenario, replicate) if replicate else scenario)
     os.replace(tmp, target)
     return directory
 
@@ -223,15 +247,17 @@ def study(out: Path, config: StudyConfig, jobs: int, dask_scheduler: str | None,
     (out / "worlds").mkdir(parents=True, exist_ok=True)
     all_worlds = worlds(config)
     sweep = sweep_specs(config) if config.sigma_sweep else []
-    needed = all_worlds + sorted({w for w, _ in sweep} - set(all_worlds), key=lambda w: (w.seed, w.drive))
+    replicas = replicate_specs(config)
+    needed = all_worlds + sorted({w for w, _ in sweep + replicas} - set(all_worlds),
+                                 key=lambda w: (w.seed, w.drive, w.replicate))
     missing = [w for w in needed if not (out / "worlds" / w.name / "scenario.json").exists()]
     if missing:
         report(f"simulating {len(missing)} world(s) into {out / 'worlds'}/ (each world's runs start once it is ready)")
     simulations = [Task(simulate_world, (vars(config.drive[w.drive]), w.seed, str(out / "worlds" / w.name),
-                                         str(data) if data else None), w.name) for w in missing]
+                                         str(data) if data else None, w.replicate), w.name) for w in missing]
     runs = [RunJob(spec, out / "worlds" / w.name, out / "runs" / w.name / spec.name)
             for w in all_worlds for _, spec in specs(config)]
-    runs += [RunJob(spec, out / "worlds" / w.name, out / "runs" / w.name / spec.name) for w, spec in sweep]
+    runs += [RunJob(spec, out / "worlds" / w.name, out / "runs" / w.name / spec.name) for w, spec in sweep + replicas]
     report(f"{len(runs)} runs over {len(needed)} worlds ({', '.join(config.drives)}; seeds 1-{config.seeds})")
     summaries = run_after(simulations, runs, lambda r: r.scenario_dir.name, jobs, dask_scheduler,
                           report if progress is None else (lambda line: None),
@@ -239,8 +265,36 @@ def study(out: Path, config: StudyConfig, jobs: int, dask_scheduler: str | None,
                           label=lambda r: f"{r.scenario_dir.name}/{r.spec.name}")
     report("runs complete: writing the tables and the report")
     rows = study_rows(out, config, all_worlds, summaries)
-    written = write_tables(out, config, rows, sweep_rows(out, sweep, summaries), t0)
+    written = write_tables(out, config, rows, sweep_rows(out, sweep, summaries), t0,
+                           replicate_rows(out, config, rows, replicas, summaries))
     return written
+
+
+def replicate_rows(out: Path, config: StudyConfig, rows: pd.DataFrame, replicas: list[tuple[World, RunSpec]],
+                   summaries: dict[Path, dict]) -> pd.DataFrame:
+    """m_gt of the replicated worlds' runs: replicate 0 (the world itself) and its perturbed copies."""
+    if not replicas:
+        return pd.DataFrame()
+    out_rows = []
+    for w, spec in replicas:
+        label = next(m for m in config.replicate_methods if run_spec(m, config.k[0]).name == spec.name)
+        if w.replicate == 1:
+            base = rows[(rows.drive == w.drive) & (rows.seed == w.seed) & (rows.method == label) & (rows.k == spec.k)]
+            out_rows += [{"drive": w.drive, "seed": w.seed, "method": label, "replicate": 0, "m_gt": v}
+                         for v in base.m_gt]
+        s = summaries[out / "runs" / w.name / spec.name]
+        out_rows.append({"drive": w.drive, "seed": w.seed, "method": label, "replicate": w.replicate,
+                         "m_gt": s["location_error_gt_m"]["mean"]})
+    return pd.DataFrame(out_rows)
+
+
+def replicate_spread(table: pd.DataFrame) -> pd.DataFrame:
+    """Per drive and method: the spread of one world's m_gt over its replicates (the standard
+    deviation and the range, averaged over the replicated worlds)."""
+    grouped = table.groupby(["drive", "method", "seed"]).m_gt
+    per_world = pd.DataFrame({"std": grouped.std(), "range": grouped.max() - grouped.min(), "n": grouped.count()})
+    return per_world.groupby(["drive", "method"]).agg(worlds=("n", "size"), replicates=("n", "max"),
+                                                      std_m_gt=("std", "mean"), range_m_gt=("range", "mean")).reset_index()
 
 
 def study_rows(out: Path, config: StudyConfig, all_worlds: list[World], summaries: dict[Path, dict]) -> pd.DataFrame:
@@ -441,7 +495,8 @@ def write_csv(path: Path, frame: pd.DataFrame) -> None:
     atomic_write(path, lambda p: frame.to_csv(p, index=False, float_format="%.6g"))
 
 
-def write_tables(out: Path, config: StudyConfig, rows: pd.DataFrame, sweep: pd.DataFrame, t0: float) -> list[str]:
+def write_tables(out: Path, config: StudyConfig, rows: pd.DataFrame, sweep: pd.DataFrame, t0: float,
+                 replicas: pd.DataFrame = pd.DataFrame()) -> list[str]:
     summary = summary_table(rows, config.bootstrap_resamples)
     paired = paired_table(rows, config.bootstrap_resamples)
     write_csv(out / "study.csv", rows)
@@ -457,13 +512,18 @@ def write_tables(out: Path, config: StudyConfig, rows: pd.DataFrame, sweep: pd.D
         write_csv(out / "sigma_sweep.csv", sweep)
         sweep_summary = sweep_table(sweep, config.bootstrap_resamples)
         written.append("sigma_sweep.csv")
+    spread = None
+    if len(replicas):
+        write_csv(out / "replicates.csv", replicas)
+        spread = replicate_spread(replicas)
+        written.append("replicates.csv")
     meta = {"config": _as_dict(config), "versions": versions(), "wall_s": time.perf_counter() - t0,
             "runs": int(len(rows)) + int(len(sweep))}
     atomic_write(out / "study.json", lambda p: p.write_text(json.dumps(meta, indent=2, default=str) + "\n"))
     written.append("study.json")
     from .study_report import report_markdown
 
-    written += report_markdown(out, config, rows, summary, paired, sweep_summary, time.perf_counter() - t0)
+    written += report_markdown(out, config, rows, summary, paired, sweep_summary, time.perf_counter() - t0, spread)
     return written
 
 
@@ -494,3 +554,18 @@ def check_study(summary_csv: Path, reference_csv: Path, rtol: float, atol: float
             if pd.isna(a) or pd.isna(b) or abs(a - b) > tol:
                 problems.append(f"{name} {col}: {a:.4g} vs reference {b:.4g} (|diff| > {tol:.3g})")
     return problems
+
+
+def rewrite_report(out: Path) -> list[str]:
+    """report.md of a finished study again from its tables (after ``benchmarks.limit`` added
+    limit.csv, say)."""
+    out = Path(out)
+    meta = json.loads((out / "study.json").read_text())
+    config = StudyConfig.from_dict(meta["config"])
+    rows, summary, paired = (pd.read_csv(out / f"{name}.csv") for name in ("study", "summary", "paired"))
+    sweep = sweep_table(pd.read_csv(out / "sigma_sweep.csv"), config.bootstrap_resamples) \
+        if (out / "sigma_sweep.csv").exists() else None
+    spread = replicate_spread(pd.read_csv(out / "replicates.csv")) if (out / "replicates.csv").exists() else None
+    from .study_report import report_markdown
+
+    return report_markdown(out, config, rows, summary, paired, sweep, meta["wall_s"], spread)

@@ -84,8 +84,40 @@ def difference_plot(path: Path, paired: pd.DataFrame, drives: list[str], k: int)
     plt.close(fig)
 
 
+def limits_section(out: Path, summary: pd.DataFrame) -> list[str]:
+    """Each drive's limits (``benchmarks.limit``: limit.csv, limit_fit.csv in the study directory) and
+    every method's median ratio beside them; a method whose ratio's CI lies wholly below the
+    smoother limit is flagged: the model of the limit is wrong there."""
+    path = out / "limit.csv"
+    if not path.exists():
+        return []
+    limit = pd.read_csv(path).set_index("drive")
+    parts = ["## The limits of this camera and this GPS", "",
+             "`python -m benchmarks.limit --study DIR`: the SfM's error model (random walks per sqrt(m) of its "
+             "heading and scale, a white position term) fitted to the SfM-alone runs' shape residuals, and by "
+             "Monte Carlo of that model and of each world's GPS model the ratio to the GPS's error that the "
+             "optimal smoother (offline) and filter (online) reach (median over the drive's worlds).", "",
+             markdown_table(limit.reset_index()[["drive", "worlds", "heading_rw_rad_per_sqrt_m", "scale_rw_per_sqrt_m",
+                                                 "position_rw_m_per_sqrt_m", "smoother_limit", "filter_limit"]]), ""]
+    fit = out / "limit_fit.csv"
+    if fit.exists():
+        table = pd.read_csv(fit)
+        wide = table.pivot(index="drive", columns="horizon_s", values=["measured_shape_rms_m", "modelled_shape_rms_m"])
+        wide.columns = [f"{'measured' if a.startswith('measured') else 'modelled'} {h:g} s" for a, h in wide.columns]
+        parts += ["The fit: the SfM's shape RMS (m) after the best horizontal similarity per window, measured "
+                  "and modelled:", "", markdown_table(wide.reset_index()), ""]
+    rows = summary[summary.drive.isin(limit.index) & (summary.method != "sfm")].copy()
+    rows["smoother_limit"] = rows.drive.map(limit.smoother_limit)
+    rows["filter_limit"] = rows.drive.map(limit.filter_limit)
+    rows["below the limit"] = np.where(rows.ci_high_ratio < rows.smoother_limit, "yes: the model is wrong here", "")
+    parts += ["Each method's median m_gt / GPS beside its drive's limits (the CI: of the mean ratio):", "",
+              markdown_table(rows[["drive", "method", "k", "median_ratio", "ci_low_ratio", "ci_high_ratio",
+                                   "smoother_limit", "filter_limit", "below the limit"]]), ""]
+    return parts
+
+
 def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame, paired: pd.DataFrame,
-                    sweep: pd.DataFrame | None, wall: float) -> list[str]:
+                    sweep: pd.DataFrame | None, wall: float, spread: pd.DataFrame | None = None) -> list[str]:
     drives = list(config.drives)
     k1 = config.k[0]
     box_plots(out / "boxplots.png", rows, drives)
@@ -150,6 +182,13 @@ def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame
                   "never knows exactly. Their sigma times 0.5 ... 4 of the GPS model's stationary error, over "
                   f"the worlds of {', '.join(config.sweep_drives)} (seeds 1-{config.sweep_seeds}):", "",
                   markdown_table(sweep), ""]
+    if spread is not None and len(spread):
+        parts += ["## One world is a random draw", "",
+                  f"The first {config.replicate_seeds} world(s) of each drive run again on {config.replicates} "
+                  "copies whose pixels differ only by rounding (a relative 2^-52, seeded): the standard deviation "
+                  "and the range of one world's m_gt over them (m; replicates.csv), beside the differences "
+                  "between methods above:", "", markdown_table(spread), ""]
+    parts += limits_section(out, summary)
     parts += ["## Every pair", "", "paired.csv holds every ordered pair of methods, per drive and pooled.", ""]
     text = "\n".join(parts) + "\n"
     atomic_write(out / "report.md", lambda p: p.write_text(text))
