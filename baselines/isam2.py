@@ -48,6 +48,11 @@ log = logging.getLogger(__name__)
 
 MIN_ANGLE_DEG = 2.0  # points enter the graph with three views and this triangulation angle at least
 POINT_ANCHOR_SIGMA = 100.0  # m: a prior on each point at its triangulation, too weak to bias it
+# markov: the anchor is relative, the point seen from its first keyframe (bearing, range). 34,000
+# absolute anchors of 100 m held the map in the registration's frame as a 0.5 m prior would (KITTI-07,
+# seed 1: a 5-13 m offset, 10.2 m mean error); white GPS outweighs them, markov's honest GPS does not.
+# 0.1 rad is 5000x less information than three views' bearings at 1 px.
+RELATIVE_ANCHOR_SIGMAS = (0.1, POINT_ANCHOR_SIGMA)  # rad, m
 MOTION_PRIOR_SIGMAS = (0.1, 10.0)  # rad, m: between consecutive keyframes; negligible next to the images
 FIRST_POSE_SIGMAS = (0.01, 1.0)  # rad, m: the prior on the first keyframe of the first update (gauge)
 # With the GPS modelled as it is (markov), its information is honest, and a tight prior on the first
@@ -90,6 +95,8 @@ class _Smoother:
         self._bias_count = 0
         self._last_bias: tuple[int, float] | None = None  # (key, time) of the newest bias variable
         self.point_anchor = gtsam.noiseModel.Isotropic.Sigma(3, POINT_ANCHOR_SIGMA)
+        self.relative_anchor = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(2, RELATIVE_ANCHOR_SIGMAS[0]),
+                                                                      RELATIVE_ANCHOR_SIGMAS[1]])
         self.motion_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, MOTION_PRIOR_SIGMAS[0]),
                                                                    np.full(3, MOTION_PRIOR_SIGMAS[1])])
         first = FIRST_POSE_SIGMAS_MARKOV if config.baseline_gps == "markov" else FIRST_POSE_SIGMAS
@@ -203,7 +210,7 @@ class _Smoother:
                 values.insert(L(p), points[p])
                 # a weak anchor: a point that turns behind a camera (zero Jacobian) or loses its
                 # parallax would make the system indeterminate
-                graph.add(gtsam.PriorFactorPoint3(L(p), points[p], self.point_anchor))
+                graph.add(self._anchor(p, views[0][0], points[p]))
                 self.in_graph_points.add(p)
                 for kk, view_uv in views:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(view_uv, self.pixel, X(kk), L(p), self.calibration))
@@ -211,6 +218,14 @@ class _Smoother:
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, self.pixel, X(k), L(p), self.calibration))
             seen.add(p)
         return seen
+
+    def _anchor(self, p: int, k: int, point: np.ndarray) -> gtsam.NonlinearFactor:
+        """The weak prior on point p as triangulated: absolute (white), or relative to keyframe k (markov)."""
+        if not self.markov:
+            return gtsam.PriorFactorPoint3(L(p), point, self.point_anchor)
+        local = self._pose(k).transformTo(point)
+        return gtsam.BearingRangeFactor3D(X(k), L(p), gtsam.Unit3(local), float(np.linalg.norm(local)),
+                                          self.relative_anchor)
 
     def _tracks(self, k: int, first: int) -> dict[int, tuple[list[tuple[int, np.ndarray]], float]]:
         """For every point keyframe k observes that is not in the graph yet: its inlier views
