@@ -29,6 +29,28 @@ DGEMM = ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 13)(
     get_cython_function_address("scipy.linalg.cython_blas", "dgemm"))
 
 
+# Integer helpers written as loops: numba's generic np.diff, np.cumsum and boolean array expressions
+# compile their shape checks and error messages (string formatting), which was half of a fresh
+# install's first refine (docs/facts.md, "A first call's compilation").
+@numba.njit(cache=True, inline="always")
+def _max_gap(ptr):
+    """max(ptr[i + 1] - ptr[i]), 0 for fewer than two entries."""
+    out = 0
+    for i in range(len(ptr) - 1):
+        out = max(out, ptr[i + 1] - ptr[i])
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _cumsum(counts):
+    out = np.empty(len(counts), np.int64)
+    total = 0
+    for i in range(len(counts)):
+        total += counts[i]
+        out[i] = total
+    return out
+
+
 @numba.njit(cache=True, inline="always")
 def _inverse3(V, d, out) -> bool:
     """out = (V + diag(d))^-1 by the adjugate; False if numerically singular."""
@@ -121,7 +143,7 @@ def _eliminate(H, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span
         S[i, i] += d_red[i]
     r = bc.copy()
     V_inv = np.empty((npt, 3, 3))
-    Y = np.empty((max(1, int(np.max(np.diff(point_ptr)))) if npt else 1, H, 3))  # Y_a of one point
+    Y = np.empty((max(1, _max_gap(point_ptr)) if npt else 1, H, 3))  # Y_a of one point
     size = 1
     for s in range(len(span_ptr) - 1):
         p = span_points[span_ptr[s]]
@@ -129,7 +151,7 @@ def _eliminate(H, U, d_red, Wd, row, point_ptr, V, d_pts, bc, bp, span_ptr, span
     Z = np.empty(3 * H * size)  # a span's Z (rows x 3m, column-major) and u (k x 3m)
     u = np.empty(3 * k * size)
     # BLAS's arguments, by reference: 'L', 'N', 'T'; rows, 3m, the leading dimensions of S and r; -1, 1
-    flags = np.array([ord("L"), ord("N"), ord("T")], np.uint8)
+    flags = np.array([76, 78, 84], np.uint8)  # "L", "N", "T" (ord() would compile numba's unicode support)
     ints = np.array([0, 0, S.shape[0], k], np.int32)
     coef = np.array([-1.0, 1.0])
     for s in range(len(span_ptr) - 1):
@@ -235,7 +257,7 @@ def _eliminate_blocks_kernel(H, S, slots, Wd, row, point_ptr, V, d_pts, bc, bp):
     npt = V.shape[0]
     r = bc.copy()
     V_inv = np.empty((npt, 3, 3))
-    Y = np.empty((max(1, int(np.max(np.diff(point_ptr)))) if npt else 1, H, 3))  # Y_a of one point
+    Y = np.empty((max(1, _max_gap(point_ptr)) if npt else 1, H, 3))  # Y_a of one point
     t = 0
     for p in range(npt):
         Vi = V_inv[p]
@@ -305,7 +327,7 @@ def _stable_by(key, items, n_keys):
     start = np.zeros(n_keys + 1, np.int64)
     for i in items:
         start[key[i] + 1] += 1
-    start = np.cumsum(start)
+    start = _cumsum(start)
     out = np.empty(len(items), np.int64)
     for i in items:
         out[start[key[i]]] = i
@@ -317,7 +339,13 @@ def _stable_by(key, items, n_keys):
 def observation_blocks(block_row, point, n_row_blocks, n_points, h):
     """``PointBlocks.of_observations``: the observations that couple a row block and a point, in
     (point, row block) order by two stable counting sorts; each run of equal pairs is one block."""
-    coupled = np.flatnonzero((block_row >= 0) & (point >= 0))
+    coupled = np.empty(len(block_row), np.int64)
+    m = 0
+    for i in range(len(block_row)):
+        if block_row[i] >= 0 and point[i] >= 0:
+            coupled[m] = i
+            m += 1
+    coupled = coupled[:m]
     sorted_obs = _stable_by(point, _stable_by(block_row, coupled, n_row_blocks), n_points)
     block = np.full(len(block_row), -1, np.int64)  # the point-order block of each observation
     row = np.empty(len(coupled), np.int64)
@@ -332,8 +360,8 @@ def observation_blocks(block_row, point, n_row_blocks, n_points, h):
             per_row[block_row[i] + 1] += 1
             n += 1
         block[i] = n - 1
-    point_ptr = np.cumsum(point_ptr)
-    indptr = np.cumsum(per_row)  # BSR: by row block, then point (the point order within each)
+    point_ptr = _cumsum(point_ptr)
+    indptr = _cumsum(per_row)  # BSR: by row block, then point (the point order within each)
     filled = indptr[:-1].copy()
     indices = np.empty(n, np.int64)
     by_point = np.empty(n, np.int64)
