@@ -57,8 +57,11 @@ MOTION_PRIOR_SIGMAS = (0.1, 10.0)  # rad, m: between consecutive keyframes; negl
 FIRST_POSE_SIGMAS = (0.01, 1.0)  # rad, m: the prior on the first keyframe of the first update (gauge)
 # With the GPS modelled as it is (markov), its information is honest, and a tight prior on the first
 # keyframe would hold the registration's heading (made over 10 m of GPS: off by up to 20 degrees,
-# docs/facts.md) against it: the prior is then the registration's own uncertainty.
-FIRST_POSE_SIGMAS_MARKOV = (0.3, 10.0)
+# docs/facts.md) against it: the prior is the registration's own uncertainty in heading, a rotation
+# about the camera's y axis (down, for a level camera looking along z), and in position. Roll and
+# pitch stay held as in white: the GPS positions do not see them on a straight road (free, they ran
+# off on KITTI-07's first 30 s, seed 1: 3 km).
+FIRST_POSE_SIGMAS_MARKOV = ((0.01, 0.3, 0.01), 10.0)  # rad about the camera's x, y, z; m
 MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fails
 # The fixed-lag window marginalises what left it in blocks of this many keyframes: GTSAM's
 # IncrementalFixedLagSmoother re-eliminates most of the window whenever it marginalises (0.2-0.4 s an
@@ -99,8 +102,8 @@ class _Smoother:
                                                                       RELATIVE_ANCHOR_SIGMAS[1]])
         self.motion_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, MOTION_PRIOR_SIGMAS[0]),
                                                                    np.full(3, MOTION_PRIOR_SIGMAS[1])])
-        first = FIRST_POSE_SIGMAS_MARKOV if config.baseline_gps == "markov" else FIRST_POSE_SIGMAS
-        self.first_pose_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, first[0]), np.full(3, first[1])])
+        rotation, position = FIRST_POSE_SIGMAS_MARKOV if self.markov else FIRST_POSE_SIGMAS
+        self.first_pose_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.broadcast_to(rotation, 3), np.full(3, position)])
         self.in_graph_points: set[int] = set()
         self.started = False
         self.update_seconds: list[float] = []
