@@ -286,38 +286,57 @@ class ISAM2Estimator(_Smoother):
     name = "isam2"
 
     def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
-                 relinearize_threshold: float = 1.0, relinearize_skip: int = 50, partial_relinearization: bool = True):
-        """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it)."""
+                 relinearize_threshold: float = 1.0, relinearize_skip: int | None = None,
+                 partial_relinearization: bool = True):
+        """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it);
+        ``relinearize_skip``: by default 50 updates (white) or 10 (markov: the honest GPS moves the map
+        further between updates; at 50, the quick drive's third world ran off, the
+        front end losing a map it tracks in the smoother's estimate again and again)."""
         super().__init__(calibration, gps_sigma, config)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = relinearize_skip
+        params.relinearizeSkip = relinearize_skip or (10 if self.markov else 50)
         # check relinearisation top-down from the cliques this update touched, not over every variable:
         # the periodic relinearisation then costs what the recent change needs, not the map's size
         params.enablePartialRelinearizationCheck = partial_relinearization
         self.params = params
         self.isam: gtsam.ISAM2 | None = None
         self.all_factors = gtsam.NonlinearFactorGraph()  # for a rebuild after a failed update
+        self.origin = 0  # the graph's first keyframe: 0, or where it restarted
 
     def _first_keyframe(self, j: int) -> int:
-        return 0
+        return self.origin
 
     def _start(self, j: int) -> None:
-        """The first update: every posed keyframe so far, its points and GPS, a prior on keyframe 0."""
+        """The first update: every posed keyframe so far, its points and GPS, a prior on the first."""
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        for k in range(j + 1):
+        first = self.origin
+        for k in range(first, j + 1):
             values.insert(X(k), self._pose(k))
-            self._add_gps(graph, values, k, 0)
-        graph.add(gtsam.PriorFactorPose3(X(0), values.atPose3(X(0)), self.first_pose_prior))
-        for k in range(j + 1):
-            self._add_observations(graph, values, k, 0)
+            self._add_gps(graph, values, k, first)
+        graph.add(gtsam.PriorFactorPose3(X(first), values.atPose3(X(first)), self.first_pose_prior))
+        for k in range(first, j + 1):
+            self._add_observations(graph, values, k, first)
         self._commit(graph, values)
+
+    def _restart(self, j: int) -> None:
+        """A new graph from keyframe j on, its first pose held where the smoother had it: after a
+        rebuild failed (the front end's map re-initialised again and again; the keyframes before j
+        keep their estimates). Reported as a map reset, which the study counts as a failure."""
+        self.origin, self.isam, self.all_factors = j, None, gtsam.NonlinearFactorGraph()
+        self.in_graph_points, self._last_bias = set(), None
+        self._start(j)
 
     def _update(self, j: int, keyframe: Keyframe) -> KeyframeStatus:
         graph, values, _ = self._keyframe_factors(j)
         status = KeyframeStatus.FUSED if keyframe.gps is not None else KeyframeStatus.NO_GPS
-        if not self._commit(graph, values):
-            status = KeyframeStatus.RECOVERED
+        try:
+            if not self._commit(graph, values):
+                status = KeyframeStatus.RECOVERED
+        except MethodError as exc:
+            log.warning("%s: iSAM2 restarts at keyframe %d", exc, j)
+            self._restart(j)
+            status = KeyframeStatus.MAP_RESET
         self._write_back(j, self.isam.calculateEstimatePose3, self.isam.calculateEstimatePoint3, self.isam.valueExists)
         return status
 
