@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-SCRIPTS = sorted(p for p in EXAMPLES.glob("*.py") if p.name != "common.py")
+# plugin_method.py is a study plug-in, not a graph (tests/test_plugins.py)
+SCRIPTS = sorted(p for p in EXAMPLES.glob("*.py") if p.name not in ("common.py", "plugin_method.py"))
 
 
 def test_there_is_an_example_per_graph_kind():

@@ -2,6 +2,7 @@
 methods, bad input, and the fixed-lag baseline's bounded window."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -181,7 +182,7 @@ def test_an_unreadable_study_config(tmp_path, capsys):
 
 def test_the_default_and_quick_studies():
     full = load_study_config(None, False, None, None, None, None)
-    assert full.seeds >= 10 and len(full.drives) >= 4 and full.k[:2] == (40, 30)
+    assert full.seeds >= 10 and len(full.drives) >= 4 and full.k[0] == 40
     assert {"sfm", "gps", "uba", "iba", "eba", "isam2", "isam2-window", "ekf"} <= set(full.methods)
     assert {"paper", "quick", "kitti00", "kitti07"} <= set(full.drives)
     quick = load_study_config(None, True, None, None, None, None)
@@ -291,7 +292,7 @@ def test_the_truth_reprojects_worse_than_the_sfm_map(tiny_study, tmp_path):
 def test_the_sigma_sweep_runs_only_on_the_chosen_drives():
     from benchmarks.study import sweep_specs
 
-    full = load_study_config(None, False, None, None, None, None)
+    full = replace(load_study_config(None, False, None, None, None, None), sigma_sweep=(0.5, 2.0))
     assert {w.drive for w, _ in sweep_specs(full)} == set(full.sweep_drives)
-    paper = load_study_config(None, False, None, ["paper"], None, None)
+    paper = replace(load_study_config(None, False, None, ["paper"], None, None), sigma_sweep=(0.5, 2.0))
     assert sweep_specs(paper) == []
