@@ -24,3 +24,13 @@ def test_the_readme_table_is_table_1_of_the_full_drive_beside_the_paper():
     assert table[0].startswith("| method | m_gps |") and table[0].endswith("| paper m_gps | paper m_gt |")
     eba = next(line for line in table if line.startswith("| eba |"))
     assert eba.endswith("| 2.48 | 5.49 |")  # the paper's Table 1
+
+
+def test_the_readme_limits_are_the_limit_study_per_drive():
+    table = results.readme_limits().splitlines()
+    assert table[0].startswith("| drive |") and table[0].endswith("| smoother limit | filter limit |")
+    rows = [line.strip("|").split("|") for line in table[2:]]
+    assert {r[0].strip() for r in rows} >= {"paper", "quick", "kitti00", "kitti07", "suburban"}
+    for r in rows:  # the offline limit below the online one, both ratios to the GPS's own error
+        smoother, filter_ = float(r[-2]), float(r[-1])
+        assert 0.3 < smoother < filter_ < 1.2, r
