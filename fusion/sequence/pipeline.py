@@ -36,6 +36,8 @@ from .sfm import IncrementalSfM, MapWindow, SfMFailure, SfMMap
 log = logging.getLogger(__name__)
 
 WARM_LAMBDA = (1e-6, 1e2)  # the clamp of a warm-started lambda ("warm" damping)
+
+
 class FrontEnd:
     """Steps 1-4 of Sec. 5.1 and the registration, one keyframe at a time: what every method with a
     camera builds on. ``add_keyframe`` poses the keyframe (``IncrementalSfM``), registers the map in
@@ -254,7 +256,12 @@ class FusionPipeline(FrontEnd):
         pull = np.zeros(3)
         try:
             problem = self._problem(window, x_star, e_star, j, gps)
-            result = self._strategy().refine(problem)
+            strategy = self._strategy()
+            result = strategy.refine(problem)
+            if self.bias is not None and not result.accepted and result.trace:
+                # every free keyframe pulled is more nonlinear than the paper's newest one: when all It_max
+                # steps were rejected, the damping schedule continues where it stopped (docs/methods.md)
+                result = replace(strategy, lambda_init=result.trace[-1].lambda_ * strategy.lambda_factor).refine(problem)
         except FusionError as exc:
             log.warning("keyframe %d: fusion failed: %s", j, exc)
             report.status = KeyframeStatus.FUSION_FAILED
