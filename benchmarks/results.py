@@ -31,16 +31,15 @@ STUDIES = [
     ("study_quick", "The quick study (CI checks it)", "gpsfusion study --quick --jobs 2 --out DIR"),
     (LIMIT, "The limit study: every default method beside the limits of this camera and this GPS",
      "gpsfusion study --jobs 2 --out DIR && python -m benchmarks.limit --study DIR"),
-    ("study", "Short drives, every default method, 10 seeds",
-     "gpsfusion study --drives quick,kitti07 --jobs 2 --out DIR"),
+    ("study", "Short drives, the paper's methods and the white baselines at k = 40 and 30, 10 seeds",
+     "gpsfusion study --drives quick,kitti07 --methods sfm,gps,uba,iba,eba,isam2,isam2-window,ekf --k 40,30 "
+     "--jobs 2 --out DIR (and sigma_sweep = [0.5, 2, 4] in a --config)"),
     ("study_short", "Short drives, the options beyond the paper",
      "gpsfusion study --drives quick,kitti07 --k 40 --seeds 10 --methods sfm,gps,uba,iba,eba,isam2,uba+global,"
      "iba+global,eba+global,iba+warm+global,iba+warm+global+markov --jobs 2 --out DIR"),
     ("study_short/fw", "Short drives, the global pass's weight",
      "gpsfusion study --drives quick,kitti07 --methods sfm,gps,iba+warm+global,iba+warm+global+fw10,"
      "iba+warm+global+fw30,isam2 --jobs 2 --out DIR"),
-    ("study_short/markov", "Short drives, the Gauss-Markov GPS term of the global pass",
-     "gpsfusion study --drives quick,kitti07 --methods sfm,gps,iba+global,iba+global+markov --jobs 2 --out DIR"),
     *[(f"study_long/{drive}", f"The {drive} drive, the options beyond the paper",
        f"gpsfusion study --drives {drive} --methods ... --k 40 --seeds 10 --jobs 2 --out DIR")
       for drive in ("paper", "kitti00", "suburban")],
@@ -144,6 +143,13 @@ def study_verdicts(paired: pd.DataFrame, against: str) -> pd.DataFrame | None:
     })
 
 
+# the earlier studies' ``+markov`` rows: a Gauss-Markov GPS term of the global pass alone, before the
+# GPS bias filter took the name (docs/methods.md); the page says so where such rows appear
+EARLIER_MARKOV = ("The `+markov` rows of this study are the global pass with a Gauss-Markov GPS term and "
+                  "white window fusions, not today's `--gps-bias markov` (the bias filter's targets in every "
+                  "window, docs/methods.md); the limit study above measures today's.")
+
+
 def study(folder: Path, title: str, command: str) -> list[str]:
     parts = [f"### {title}", "", f"`{command}` (`benchmarks/reference/{folder.relative_to(REFERENCE)}/`)"]
     meta = folder / "study.json"
@@ -152,7 +158,10 @@ def study(folder: Path, title: str, command: str) -> list[str]:
         config = data["config"]
         parts[-1] += (f": {', '.join(config['drives'])}, seeds 1-{config['seeds']}, {data['runs']} runs, "
                       f"{data['wall_s'] / 60:.0f} min")
-    parts += ["", markdown(study_summary(pd.read_csv(folder / "summary.csv"))), ""]
+    summary = pd.read_csv(folder / "summary.csv")
+    if folder.name not in ("study_quick", LIMIT) and summary.method.str.contains("markov").any():
+        parts += ["", EARLIER_MARKOV]
+    parts += ["", markdown(study_summary(summary)), ""]
     paired = pd.read_csv(folder / "paired.csv")
     for against in ("gps", "isam2"):
         verdicts = study_verdicts(paired, against)
