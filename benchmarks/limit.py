@@ -193,7 +193,7 @@ def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.nda
                     heading_sigma=heading_sigma, scale_sigma=scale_sigma)
     marks, filtered, filtered_P = [], [], []
     i = int(np.searchsorted(fix_t, path.t[0], side="right"))
-    for k in np.flatnonzero(fix_t <= path.t[0]):
+    for k in np.flatnonzero(fix_t == path.t[0]):  # (a fix before the start is not of the state)
         f.update(fixes[:, k])
     marks.append(f.mark())
     filtered.append(f.position)

@@ -71,3 +71,39 @@ def test_the_fit_recovers_the_drift_it_was_given():
     assert fitted.heading == pytest.approx(given.heading, rel=0.2)
     assert fitted.scale == pytest.approx(given.scale, rel=0.2)
     assert fitted.position < 0.2 * given.heading * np.sqrt(10.0)  # no white term where there is none
+
+
+def test_the_pipelines_filter_is_the_limits_filter():
+    """``MotionAndGPS``, fed keyframe by keyframe with the poses of a map and the fixes received since
+    (as ``--gps-bias markov`` and the markov EKF feed it), gives the positions of the batch filter and
+    smoother whose errors the limit is (``run_filter``, checked above against their covariances), to
+    1e-9 m: the online fusion's targets reach the filter limit on the model's own errors."""
+    from benchmarks.limit import integrate
+    from fusion.sequence.drift_filter import MotionAndGPS
+
+    path, noise, drift = city_path(seconds=120.0), GPSNoise(30.0, 3.2, 1.0), SfMDrift(0.002, 0.004, 0.001)
+    rng = np.random.default_rng(2)
+    fix_t = np.arange(0.5, path.t[-1], 1.0)  # after the first keyframe: both filters start at its pose
+    truth_at_fixes = np.column_stack([np.interp(fix_t, path.t, path.xy[:, a]) for a in range(2)])
+    model = GPSModel(tau=noise.tau, sigma_markov=noise.sigma_markov, sigma_white=noise.sigma_white)
+    fixes = gps_draws(model, fix_t, truth_at_fixes, rng, 2)
+    turns, steps = sfm_motion(path, drift, rng, 2, scale0=0.05)
+    filtered, smoothed = run_filter(path, turns, steps, fix_t, fixes, noise, drift, path.heading[:1].repeat(2),
+                                    heading_sigma=0.1, scale_sigma=0.1)  # MotionAndGPS's start (DriftFilter's)
+    mapped = integrate(path, turns, steps)
+    heading = path.heading[0] + np.concatenate([np.zeros((2, 1)), np.cumsum(turns, axis=1)], axis=1)
+    for n in range(2):
+        c, s = np.cos(heading[n]), np.sin(heading[n])  # cameras looking along their z, level
+        R = np.stack([np.stack([s, -c, np.zeros_like(c)], -1), np.stack([np.zeros_like(c)] * 2 + [-np.ones_like(c)], -1),
+                      np.stack([c, s, np.zeros_like(c)], -1)], -1)
+        motion = MotionAndGPS(noise, drift)
+        motion.start(0, path.t[0], R[0], mapped[n, 0])
+        bounds = np.searchsorted(fix_t, path.t, side="right")
+        received = np.column_stack([fix_t, fixes[n], np.zeros(len(fix_t))])
+        for j in range(1, len(path.t)):
+            motion.keyframe(j, path.t[j], (R[j - 1], mapped[n, j - 1]), (R[j], mapped[n, j]),
+                            received[bounds[j - 1]:bounds[j]])
+        online = motion.positions()
+        np.testing.assert_allclose(np.array([online[j] for j in range(len(path.t))]), filtered[n], atol=1e-9)
+        offline = motion.smoothed()
+        np.testing.assert_allclose(np.array([offline[j] for j in range(len(path.t))]), smoothed[n], atol=1e-9)

@@ -388,3 +388,25 @@ def test_window_gps_in_a_noise_free_world_returns_the_truth(method):
     positions, truth = result.trajectory.positions, world.keyframe_groundtruth().positions
     fitted = similarity_from_points(positions, truth).apply(positions)
     assert np.abs(fitted - truth).max() < 1e-6
+
+
+@pytest.mark.slow
+def test_the_online_markov_fusion_in_a_noise_free_world_returns_the_truth():
+    """--gps-bias markov, exact images and an exact GPS at every frame (the filter told the GPS is
+    within millimetres): the bias filter's targets and the fused trajectory are the truth, in the GPS
+    frame, to 0.1 m (the SfM's motion between two keyframes is taken as uniform in time, and the
+    fixes come at 25 Hz between them)."""
+    from fusion import IBA
+    from fusion.sequence import FusionPipeline, PipelineConfig, run_sequence
+
+    world = simulate(SimulationConfig.from_dict(NOISE_FREE))
+    pipeline = FusionPipeline(world.calibration, IBA(),
+                              PipelineConfig(k=30, gps_bias="markov", gps_model=(30.0, 0.001, 0.001)))
+    result = run_sequence(pipeline, world)
+    truth = world.keyframe_groundtruth().positions
+    targets = pipeline.bias.smoothed()
+    assert len(targets) > 0.9 * world.measurements.n_keyframes
+    errors = np.array([np.linalg.norm(xy - truth[j, :2]) for j, xy in targets.items()])
+    assert errors.max() < 0.1 and np.median(errors) < 0.01, errors
+    assert (result.table()["status"] == "fused").sum() > 0.8 * world.measurements.n_keyframes
+    assert np.linalg.norm(result.trajectory.positions - truth, axis=1).max() < 0.1

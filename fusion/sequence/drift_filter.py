@@ -252,6 +252,8 @@ class MotionAndGPS:
         step = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
         t0, done = self._time, 0.0
         for t_fix, x, y, _ in np.asarray(fixes).reshape(-1, 4):
+            if t_fix < t0:  # before the filter's start: where the vehicle was then is not in the state
+                continue
             w = 1.0 if time <= t0 else float(np.clip((t_fix - t0) / (time - t0), 0.0, 1.0))
             f.predict(max(t_fix, f.time), np.array([turn * (w - done)]), (step * (w - done))[None])
             f.update(np.array([[x, y]]))
