@@ -273,6 +273,8 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
     by_drive: dict[str, list[tuple[int, Scenario, Path]]] = {}
     for path in runs:
         drive, world_seed = path.parent.parent.name.rsplit("-s", 1)
+        if not world_seed.isdigit():  # a replicate (<drive>-s<seed>-r<i>): the fit takes each world once
+            continue
         by_drive.setdefault(drive, []).append((int(world_seed), read_scenario(study / "worlds" / path.parent.parent.name),
                                                path.parent))
     rng = np.random.default_rng(seed)
