@@ -183,21 +183,18 @@ def fit_drift(measured: np.ndarray, responses: np.ndarray) -> SfMDrift:
 # --- the limits ------------------------------------------------------------------------------------
 def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.ndarray, fixes: np.ndarray,
                noise: GPSNoise, drift: SfMDrift, heading0: np.ndarray, heading_sigma: float = 0.05,
-               scale_sigma: float = 0.05, covariances: bool = False, reacquire: bool = False) -> tuple[np.ndarray, ...]:
+               scale_sigma: float = 0.05, covariances: bool = False) -> tuple[np.ndarray, ...]:
     """The filter's and the smoother's positions (n, m, 2) at the keyframes, from the measured
     motion, the fixes (n, f, 2) at times ``fix_t`` and the heading the map starts with (n,), off the
     truth by its registration's error; with ``covariances``, also their position covariances
-    (n, m, 2, 2). A fix between two keyframes comes after the fraction of the motion up to its time.
-    The filter gates the fixes but, by default, never re-acquires after refused ones (``reacquire``:
-    the pipeline's guard against an SfM that leaves its model, which the model's draws never do; it
-    took excursions of the GPS for the truth)."""
+    (n, m, 2, 2). A fix between two keyframes comes after the fraction of the motion up to its time."""
     n = len(turns)
     f = DriftFilter(noise, drift, path.t[0], np.repeat(path.xy[:1], n, axis=0), heading0,
                     heading_sigma=heading_sigma, scale_sigma=scale_sigma)
     marks, filtered, filtered_P = [], [], []
     i = int(np.searchsorted(fix_t, path.t[0], side="right"))
     for k in np.flatnonzero(fix_t == path.t[0]):  # (a fix before the start is not of the state)
-        f.update(fixes[:, k], reacquire=reacquire)
+        f.update(fixes[:, k])
     marks.append(f.mark())
     filtered.append(f.position)
     filtered_P.append(f.P[:, :2, :2].copy())
@@ -207,7 +204,7 @@ def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.nda
         while i < len(fix_t) and fix_t[i] <= t1:
             w = (fix_t[i] - t0) / (t1 - t0)
             f.predict(fix_t[i], turns[:, j - 1] * (w - done), steps[:, j - 1] * (w - done))
-            f.update(fixes[:, i], reacquire=reacquire)
+            f.update(fixes[:, i])
             done, i = w, i + 1
         f.predict(t1, turns[:, j - 1] * (1.0 - done), steps[:, j - 1] * (1.0 - done))
         marks.append(f.mark())

@@ -77,9 +77,7 @@ def test_the_pipelines_filter_is_the_limits_filter():
     """``MotionAndGPS``, fed keyframe by keyframe with the poses of a map and the fixes received since
     (as ``--gps-bias markov`` and the markov EKF feed it), gives the positions of the batch filter and
     smoother whose errors the limit is (``run_filter``, checked above against their covariances), to
-    1e-9 m, given its start and its re-acquisition after refused fixes: the online fusion's targets
-    reach the filter limit on the model's own errors (the limit's filter does not re-acquire: with
-    the GPS's excursions that cost the smoother up to 12 % on a suburban world)."""
+    1e-9 m: the online fusion's targets reach the filter limit on the model's own errors."""
     from benchmarks.limit import integrate
     from fusion.sequence.drift_filter import MotionAndGPS
 
@@ -91,7 +89,7 @@ def test_the_pipelines_filter_is_the_limits_filter():
     fixes = gps_draws(model, fix_t, truth_at_fixes, rng, 2)
     turns, steps = sfm_motion(path, drift, rng, 2, scale0=0.05)
     filtered, smoothed = run_filter(path, turns, steps, fix_t, fixes, noise, drift, path.heading[:1].repeat(2),
-                                    heading_sigma=0.1, scale_sigma=0.1, reacquire=True)  # as MotionAndGPS starts and gates
+                                    heading_sigma=0.1, scale_sigma=0.1)  # MotionAndGPS's start (DriftFilter's)
     mapped = integrate(path, turns, steps)
     heading = path.heading[0] + np.concatenate([np.zeros((2, 1)), np.cumsum(turns, axis=1)], axis=1)
     for n in range(2):

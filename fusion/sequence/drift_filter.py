@@ -150,10 +150,10 @@ class DriftFilter:
         self._predicted.append((self.x.copy(), self.P.copy()))
         self._updated.append((self.x.copy(), self.P.copy()))
 
-    def update(self, fix: np.ndarray, gate: bool = True, reacquire: bool = True) -> np.ndarray:
+    def update(self, fix: np.ndarray, gate: bool = True) -> np.ndarray:
         """A GPS fix (n, 2) at the current time; returns which filters took it (the others refused
         it as an outlier: an innovation beyond the chi-square 99.9 % quantile, unless more than
-        ``GATE_PATIENCE`` fixes in a row were refused and ``reacquire``)."""
+        ``GATE_PATIENCE`` fixes in a row were refused)."""
         fix = np.broadcast_to(np.asarray(fix, float), (self.n, 2))
         H = np.zeros((2, 6))
         H[:, P], H[:, B] = np.eye(2), np.eye(2)
@@ -161,7 +161,7 @@ class DriftFilter:
         S = H @ self.P @ H.T + self.noise.sigma_white**2 * np.eye(2)
         S_inv = np.linalg.inv(S)
         distance = np.einsum("ni,nij,nj->n", y, S_inv, y)
-        take = (distance <= GATE) | (reacquire & (self.refused >= GATE_PATIENCE)) if gate else np.ones(self.n, bool)
+        take = (distance <= GATE) | (self.refused >= GATE_PATIENCE) if gate else np.ones(self.n, bool)
         lost = take & (self.refused >= GATE_PATIENCE)  # the motion, not the GPS, went wrong: re-acquire
         if lost.any():
             self.P[lost] += np.diag([REACQUIRE[0] ** 2] * 2 + [REACQUIRE[1] ** 2, REACQUIRE[2] ** 2, 0.0, 0.0])
