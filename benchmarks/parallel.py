@@ -91,6 +91,9 @@ def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
     from .program import single_threaded_blas
     from .runner import run, write_failure
 
+    done = Path(out_dir) / "summary.json"
+    if done.exists():  # finished already: a task Dask re-runs because its worker died before reporting it
+        return json.loads(done.read_text())
     single_threaded_blas()
     spec, scenario = RunSpec.from_dict(spec_dict), read_scenario(scenario_dir)
     try:
