@@ -295,7 +295,7 @@ class ISAM2Estimator(_Smoother):
         super().__init__(calibration, gps_sigma, config)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = relinearize_skip or (10 if self.markov else 50)
+        params.relinearizeSkip = (10 if self.markov else 50) if relinearize_skip is None else relinearize_skip
         # check relinearisation top-down from the cliques this update touched, not over every variable:
         # the periodic relinearisation then costs what the recent change needs, not the map's size
         params.enablePartialRelinearizationCheck = partial_relinearization

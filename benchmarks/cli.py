@@ -318,6 +318,11 @@ def options_of(args: argparse.Namespace) -> dict:
 
 
 # --- entry point -----------------------------------------------------------------------------------
+def _gps_noise_option(parser: argparse.ArgumentParser, where: str) -> None:
+    parser.add_argument("--gps-noise", choices=["lowcost", "none"], default="lowcost",
+                        help=f"{where}: the OXTS fixes degraded by the low-cost model at 1 Hz (seeded), or as they are")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gpsfusion", description="GPS + SfM fusion by constrained BA (Lhuillier 2011)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
@@ -333,8 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "DRIVE_DIR: docs/kitti_raw.md)")
     sim.add_argument("--data", type=Path, help="the real data for --dataset (default: $GPSFUSION_DATA, else "
                      "the repository's data/; for kitti-raw the drive's *_sync folder)")
-    sim.add_argument("--gps-noise", choices=["lowcost", "none"], default="lowcost",
-                     help="kitti-raw: the OXTS fixes degraded by the low-cost model at 1 Hz (seeded), or as they are")
+    _gps_noise_option(sim, "with --dataset kitti-raw")
     sim.add_argument("--seed", type=int)
     sim.add_argument("--faults", type=Path, help="TOML of injected faults (benchmarks/faults.py)")
     sim.add_argument("--out", type=Path, required=True)
@@ -352,8 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--calib", type=Path, help="with --images: TOML with fx, fy, cx, cy[, distortion], or KITTI calib.txt")
     run.add_argument("--gps", type=Path, help="with --images: the GPS log")
     run.add_argument("--gps-format", choices=["csv", "nmea", "gpx"], help="default: from the file name (csv)")
-    run.add_argument("--gps-noise", choices=["lowcost", "none"], default="lowcost",
-                     help="with --kitti-raw: the OXTS fixes degraded by the low-cost model at 1 Hz (seeded), or as they are")
+    _gps_noise_option(run, "with --kitti-raw")
     run.add_argument("--fps", type=float, help="frame rate of --images (default: the video's own)")
     run.add_argument("--start-time", type=float, help="time of the first frame in the GPS log's clock "
                      "(POSIX s for NMEA / GPX; default: the first fix)")
