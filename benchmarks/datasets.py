@@ -248,10 +248,10 @@ def kitti_raw_scenario(drive: Path, seed: int = 0, gps_noise: str = "lowcost", c
         fix_t, fix_xyz = oxts_t, t_cam
         gps_config = "OXTS (RTK) at the camera, 10 Hz"
     else:
-        model = GPSModel()
-        fix_t = np.arange(oxts_t[0], oxts_t[-1] + 1e-9, 1.0 / model.rate)
-        fix_xyz = truth.position_at(fix_t) + model.errors(fix_t, np.random.default_rng(seed))
-        fix_xyz[:, 2] = 0.0  # a 2D receiver: the local frame's height
+        model = GPSModel()  # its clock starts at 0, the drive's at its first OXTS time
+        fixes = simulate_gps(model, oxts_t[-1] - oxts_t[0], lambda t: truth.position_at(t + oxts_t[0]),
+                             np.random.default_rng(seed))
+        fix_t, fix_xyz = fixes.t + oxts_t[0], fixes.xyz
         gps_config = asdict(model)
     lat, lon, alt = origin.to_geodetic(fix_xyz)
     gps = pd.DataFrame({"t": fix_t, "lat": lat, "lon": lon, "alt": alt})
