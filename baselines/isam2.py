@@ -71,6 +71,18 @@ MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fai
 MARGINALISE_EVERY = 10
 
 
+def isam2_params(relinearize_threshold: float, relinearize_skip: int, partial_relinearization: bool) -> gtsam.ISAM2Params:
+    """Both smoothers' iSAM2 settings. ``partial_relinearization``: check relinearisation top-down
+    from the cliques an update touched, not over every variable, so that the periodic
+    relinearisation costs what the recent change needs, not the map's size (isam2-window in the
+    study: 0.20 -> 0.11 s per keyframe, its errors equal within the study's CI; docs/facts.md)."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_threshold)
+    params.relinearizeSkip = relinearize_skip
+    params.enablePartialRelinearizationCheck = partial_relinearization
+    return params
+
+
 class _Smoother:
     """What both smoothers share: the front end, the factors of a keyframe, the write-back."""
 
@@ -293,13 +305,8 @@ class ISAM2Estimator(_Smoother):
         further between updates; at 50, the quick drive's third world ran off, the
         front end losing a map it tracks in the smoother's estimate again and again)."""
         super().__init__(calibration, gps_sigma, config)
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = (10 if self.markov else 50) if relinearize_skip is None else relinearize_skip
-        # check relinearisation top-down from the cliques this update touched, not over every variable:
-        # the periodic relinearisation then costs what the recent change needs, not the map's size
-        params.enablePartialRelinearizationCheck = partial_relinearization
-        self.params = params
+        skip = (10 if self.markov else 50) if relinearize_skip is None else relinearize_skip
+        self.params = isam2_params(relinearize_threshold, skip, partial_relinearization)
         self.isam: gtsam.ISAM2 | None = None
         self.all_factors = gtsam.NonlinearFactorGraph()  # for a rebuild after a failed update
         self.origin = 0  # the graph's first keyframe: 0, or where it restarted
@@ -414,14 +421,12 @@ class FixedLagEstimator(_Smoother):
     name = "isam2-window"
 
     def __init__(self, calibration: Calibration, gps_sigma: float, config: PipelineConfig = PipelineConfig(),
-                 relinearize_threshold: float = 1.0, relinearize_skip: int = 10):
+                 relinearize_threshold: float = 1.0, relinearize_skip: int = 10,
+                 partial_relinearization: bool = True):
         """``gps_sigma``: the GPS error per axis (m) its factors assume (a user rarely knows it)."""
         super().__init__(calibration, gps_sigma, config)
         self.lag = float(config.k - 1)
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = relinearize_skip
-        self.params = params
+        self.params = isam2_params(relinearize_threshold, relinearize_skip, partial_relinearization)
         self.smoother: gtsam.IncrementalFixedLagSmoother | None = None
         self.last_seen: dict[int, int] = {}  # point -> the newest keyframe observing it
         self.estimated: set[int] = set()  # every point the window has estimated (marginalised ones too)
