@@ -75,8 +75,8 @@ def isam2_params(relinearize_threshold: float, relinearize_skip: int, partial_re
     """Both smoothers' iSAM2 settings. ``partial_relinearization``: check relinearisation top-down
     from the cliques an update touched, not over every variable, so that the periodic
     relinearisation costs what the recent change needs, not the map's size (isam2-window in the
-    limit study: the median keyframe 0.105 -> 0.059 s on the quick drive, 0.104 -> 0.067 on KITTI-07, its
-    errors equal within the study's CIs; docs/facts.md)."""
+    limit study: the median keyframe 0.105 -> 0.059 s on the quick drive, 0.104 -> 0.067 s on
+    KITTI-07, its errors equal within the study's CIs; docs/facts.md)."""
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)
     params.relinearizeSkip = relinearize_skip
