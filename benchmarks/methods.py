@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import inspect
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from fusion import STRATEGIES, InputError, make_strategy
 from fusion.sequence import Estimator, FusionPipeline, GPSOnly, PipelineConfig
 from fusion.sequence.estimator import REQUIRED
 
+from .fingerprint import RUN_MODULES, fingerprint
 from .gps_model import BASELINE_GPS_SIGMA
 
 Factory = Callable[[Calibration, PipelineConfig], Estimator]
@@ -33,11 +35,17 @@ Factory = Callable[[Calibration, PipelineConfig], Estimator]
 
 @dataclass(frozen=True)
 class Method:
-    """A method: its name, its roles (None: any option, a plug-in's business) and its factory."""
+    """A method: its name, its roles (None: any option, a plug-in's business), its factory, and
+    the code its runs depend on beyond the run machinery (modules or files: ``benchmarks.fingerprint``)."""
 
     name: str
     roles: frozenset[str] | None
     factory: Factory
+    code: tuple[str | Path, ...] = ()
+
+    def fingerprint(self) -> str:
+        """The hash of the code a run of this method depends on (``summary.json``'s ``code``)."""
+        return fingerprint((*RUN_MODULES, *self.code))
 
     @property
     def is_fusion(self) -> bool:
@@ -54,22 +62,14 @@ def _fusion(name: str) -> Factory:
     return lambda calibration, config: FusionPipeline(calibration, make_strategy(name, config.weight_scale), config)
 
 
-def _isam2(calibration: Calibration, config: PipelineConfig) -> Estimator:
-    from baselines.isam2 import ISAM2Estimator
+def _baseline(name: str, module: str, estimator: str) -> Method:
+    """A baseline, its module imported on first use (only its runs load GTSAM's smoothers) and named,
+    not imported, here: its code is its runs' alone (``code``)."""
+    def factory(calibration: Calibration, config: PipelineConfig) -> Estimator:
+        cls = getattr(importlib.import_module(module), estimator)
+        return cls(calibration, BASELINE_GPS_SIGMA * config.gps_sigma_scale, config)
 
-    return ISAM2Estimator(calibration, BASELINE_GPS_SIGMA * config.gps_sigma_scale, config)
-
-
-def _isam2_window(calibration: Calibration, config: PipelineConfig) -> Estimator:
-    from baselines.isam2 import FixedLagEstimator
-
-    return FixedLagEstimator(calibration, BASELINE_GPS_SIGMA * config.gps_sigma_scale, config)
-
-
-def _ekf(calibration: Calibration, config: PipelineConfig) -> Estimator:
-    from baselines.ekf import EKFEstimator
-
-    return EKFEstimator(calibration, BASELINE_GPS_SIGMA * config.gps_sigma_scale, config)
+    return Method(name, frozenset({"baseline"}), factory, (module,))
 
 
 BUILT_IN: dict[str, Method] = {m.name: m for m in [
@@ -77,9 +77,9 @@ BUILT_IN: dict[str, Method] = {m.name: m for m in [
     Method("gps", frozenset(), lambda calibration, config: GPSOnly()),
     *(Method(name, frozenset({"pipeline", "fusion"} | ({"weighted"} if cls.weight_parameter else set())),
              _fusion(name)) for name, cls in STRATEGIES.items()),
-    Method("isam2", frozenset({"baseline"}), _isam2),
-    Method("isam2-window", frozenset({"baseline"}), _isam2_window),
-    Method("ekf", frozenset({"baseline"}), _ekf),
+    _baseline("isam2", "baselines.isam2", "ISAM2Estimator"),
+    _baseline("isam2-window", "baselines.isam2", "FixedLagEstimator"),
+    _baseline("ekf", "baselines.ekf", "EKFEstimator"),
 ]}
 METHODS = tuple(BUILT_IN)
 FUSION_METHODS = tuple(name for name, m in BUILT_IN.items() if m.is_fusion)
@@ -117,7 +117,8 @@ def method(name: str) -> Method:
             raise InputError(f"method {name!r}: entry point {found[0].value!r} does not load "
                              f"({type(exc).__name__}: {_first_line(exc)})") from None
     _check_plugin(name, factory)
-    return Method(name, None, factory)
+    source = inspect.getsourcefile(factory)  # a plug-in's own file (its package's others are not followed)
+    return Method(name, None, factory, (Path(source),) if source else ())
 
 
 def _load(module_name: str):

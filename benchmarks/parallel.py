@@ -3,7 +3,8 @@
 A task is a top-level function and its arguments (both picklable). ``execute`` runs them serially
 (``jobs=1``), in a process pool, or on the Dask scheduler at ``dask_scheduler``, and calls
 ``on_done(label, result)`` as each one finishes, in the order they finish; it may return tasks that
-depend on the one just done. Resuming is the caller's: a task whose output exists is not given again.
+depend on the one just done. Resuming is the caller's: a task whose output exists is not given again,
+unless (a run) other code than now made it (``RunJob.state``).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 
 from fusion import InputError
 
-from .runner import FUSION_METHODS, RunSpec
+from .runner import FUSION_METHODS, RunSpec, method
 
 
 @dataclass(frozen=True)
@@ -91,11 +92,12 @@ def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
     from .program import single_threaded_blas
     from .runner import run, write_failure
 
-    done = Path(out_dir) / "summary.json"
-    if done.exists():  # finished already: a task Dask re-runs because its worker died before reporting it
-        return json.loads(done.read_text())
+    spec = RunSpec.from_dict(spec_dict)
+    done = RunJob(spec, Path(scenario_dir), Path(out_dir))
+    if done.state(method(spec.method).fingerprint()) == "current":  # a task Dask re-runs because its worker
+        return json.loads(done.summary_path.read_text())                  # died before reporting it
     single_threaded_blas()
-    spec, scenario = RunSpec.from_dict(spec_dict), read_scenario(scenario_dir)
+    scenario = read_scenario(scenario_dir)
     try:
         summary, _ = run(spec, scenario, Path(out_dir), maps=False)
     except Exception as exc:  # a method's failure, not the study's: recorded, counted
@@ -127,19 +129,42 @@ class RunJob:
     def summary_path(self) -> Path:
         return self.out_dir / "summary.json"
 
+    def state(self, code: str) -> str:
+        """"missing"; "current": finished by the code whose fingerprint is ``code``; "stale": by other
+        code (it runs again); "unrecorded": finished before runs recorded their code (kept: reported,
+        delete it to run it again)."""
+        if not self.summary_path.exists():
+            return "missing"
+        made_by = json.loads(self.summary_path.read_text()).get("code")
+        return "unrecorded" if made_by is None else "current" if made_by == code else "stale"
+
     def task(self, label: str) -> Task:
         return Task(run_one, (self.spec.to_dict(), str(self.scenario_dir), str(self.out_dir)), label)
+
+
+def _pending(runs: Sequence[RunJob], report: Callable[[str], None]) -> tuple[list[RunJob], dict[Path, dict]]:
+    """The runs to do, the longest first (missing, or finished by other code than now), and the
+    summaries of the others by output directory."""
+    codes = {name: method(name).fingerprint() for name in {r.spec.method for r in runs}}
+    states = [r.state(codes[r.spec.method]) for r in runs]
+    todo = longest_first([r for r, s in zip(runs, states) if s in ("missing", "stale")])
+    done = {r.out_dir: json.loads(r.summary_path.read_text()) for r, s in zip(runs, states) if s in ("current", "unrecorded")}
+    stale, unrecorded = states.count("stale"), states.count("unrecorded")
+    if done or stale:
+        report(f"{len(done)} run(s) already complete, {len(todo)} to go"
+               + (f" ({stale} of them finished by other code than now: run again)" if stale else ""))
+    if unrecorded:
+        report(f"{unrecorded} complete run(s) do not record the code that made them: kept (delete one to run it again)")
+    return todo, done
 
 
 def run_jobs(runs: Sequence[RunJob], jobs: int, dask_scheduler: str | None,
              report: Callable[[str], None] = print, progress: Callable[[int], None] | None = None,
              label: Callable[[RunJob], str] = lambda r: r.spec.name) -> dict[Path, dict]:
-    """Every run not yet complete (no summary.json), in parallel, the longest first; returns every
-    run's summary by its output directory. A finished run is never redone."""
-    todo = longest_first([r for r in runs if not r.summary_path.exists()])
-    done = {r.out_dir: json.loads(r.summary_path.read_text()) for r in runs if r not in todo}
-    if done:
-        report(f"{len(done)} run(s) already complete, {len(todo)} to go")
+    """Every run not complete (no summary.json) or not current (finished by other code than now:
+    ``RunJob.state``), in parallel, the longest first; returns every run's summary by its output
+    directory."""
+    todo, done = _pending(runs, report)
     by_label = {label(r): r for r in todo}
     t0 = time.perf_counter()
 
@@ -159,10 +184,7 @@ def run_after(prerequisites: Sequence[Task], runs: Sequence[RunJob], needs: Call
               label: Callable[[RunJob], str] = lambda r: r.spec.name) -> dict[Path, dict]:
     """As ``run_jobs``, each run waiting for the prerequisite task labelled ``needs(run)`` (a world to
     simulate) only, not for all of them; a world's runs start the longest first."""
-    todo = longest_first([r for r in runs if not r.summary_path.exists()])
-    done = {r.out_dir: json.loads(r.summary_path.read_text()) for r in runs if r not in todo}
-    if done:
-        report(f"{len(done)} run(s) already complete, {len(todo)} to go")
+    todo, done = _pending(runs, report)
     waiting: dict[str, list[RunJob]] = {}
     labels = {t.label for t in prerequisites}
     ready = []

@@ -8,14 +8,16 @@
                          final location error against GPS and ground truth (m)
     OUT/summary.json     location errors (mean, std, max: the paper's m, sigma, infinity), time per
                          keyframe (median, mean), keyframes, failures, statuses, parameters, the hash
-                         of the measurements read
+                         of the measurements read, the hash of the code that ran (``code``:
+                         benchmarks.fingerprint)
     OUT/map.npz          the final map (camera poses R, t; track, point; inlier obs_keyframe, obs_track),
                          for the image error of the final poses and points (methods with points)
     OUT/trajectory.geojson, OUT/trajectory.gpx   the track on a map (WGS 84): the fused track with each
                          keyframe's status and sigma_h_m, the GPS fixes, the ground truth where known
 
 Every file is written to a temporary name and renamed: an interrupted run leaves no half file, and a
-run is complete exactly when its summary.json exists.
+run is complete when its summary.json exists; it is current while its ``code`` is the code's now
+(``benchmarks.parallel.RunJob.state``).
 """
 
 from __future__ import annotations
@@ -143,6 +145,7 @@ def write_failure(spec: RunSpec, scenario: Scenario, error: BaseException, out: 
         "keyframes": int(scenario.measurements.n_keyframes), "failures": int(scenario.measurements.n_keyframes),
         "statuses": {}, "registrations": [], "measurements_hash": measurements_hash(scenario),
         "reprojection_rms_px": None, "rejected_step_fraction": None, "versions": versions(),
+        "code": method(spec.method).fingerprint(),
     }
     atomic_write(out / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"))
     log.warning("%s failed: %s", spec.name, message)
@@ -178,7 +181,7 @@ def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Pa
         "registrations": result.registrations, "measurements_hash": measurements_hash(scenario),
         "reprojection_rms_px": None if result.map is None else reprojection_rms(scenario, result.map),
         "rejected_step_fraction": rejected_step_fraction(rows),
-        **result.gps.info(), **result.extra, "versions": versions(),
+        **result.gps.info(), **result.extra, "versions": versions(), "code": method(spec.method).fingerprint(),
     }
     if result.map is not None:
         m = result.map

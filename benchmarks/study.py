@@ -14,7 +14,8 @@ design: same keyframes, same measurements; ``measurements_hash`` in study.csv sh
     OUT/sigma_sweep.csv  the baselines' GPS sigma x 0.5 ... 4 over the sweep worlds (default study)
     OUT/report.md      the tables, box plots per drive, the paired differences, each verdict with its CI
 
-Resumable (a finished run or world is never redone; files are written atomically), parallel by
+Resumable (a finished world is never redone, a finished run only if the code its method imports
+changed: ``benchmarks.fingerprint``; files are written atomically), parallel by
 ``--jobs`` or on a Dask cluster. A run that diverges (a map reset, or a maximum error against ground
 truth above 30 m) is a failure: reported and counted, never dropped.
 """

@@ -143,6 +143,24 @@ def test_resuming_redoes_nothing_and_an_interruption_loses_nothing(tiny_study):
     assert not list(out.rglob("*.tmp*"))
 
 
+@pytest.mark.slow
+def test_a_run_made_by_other_code_runs_again_and_an_unrecorded_one_is_kept(tiny_study):
+    config, out, _, _ = tiny_study
+    stale = out / "runs" / "tiny-s1" / "eba_k15" / "summary.json"
+    unrecorded = out / "runs" / "tiny-s2" / "isam2-window_k20" / "summary.json"
+    before = json.loads(stale.read_text())
+    stale.write_text(json.dumps({**before, "code": "0" * 16, "location_error_gt_m": {"mean": -1.0}}))
+    kept = {k: v for k, v in json.loads(unrecorded.read_text()).items() if k != "code"}
+    unrecorded.write_text(json.dumps(kept))
+    lines = []
+    study(out, config, jobs=1, dask_scheduler=None, report=lines.append)
+    assert any("1 to go (1 of them finished by other code than now: run again)" in line for line in lines)
+    assert any("1 complete run(s) do not record the code" in line for line in lines)
+    again = json.loads(stale.read_text())
+    assert again["code"] == before["code"] and again["location_error_gt_m"] == before["location_error_gt_m"]
+    assert json.loads(unrecorded.read_text()) == kept
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--drives", "moon"], "unknown drive"),
     (["--methods", "sqp"], "unknown method"),
