@@ -7,7 +7,8 @@ The hash covers the project's modules reachable by imports from the run machiner
 own modules: every import statement, at module level or inside a function, relative ones resolved.
 Each module enters by its syntax tree without docstrings, so that editing a comment, a docstring or
 the layout reruns nothing. Third-party packages are not walked: their versions are in
-``summary.json``'s ``versions``. Written by hand rather than with ``modulefinder``: the one parse
+``summary.json``'s ``versions`` (a Python of another minor version dumps its trees differently:
+its runs count as other code). Written by hand rather than with ``modulefinder``: the one parse
 gives both the imports and the tree to hash, and ``modulefinder`` walks the whole standard library
 and every dependency too.
 """
@@ -97,7 +98,7 @@ def sources(entries: Iterable[str | Path], root: Path = ROOT) -> dict[str, str]:
         if path is None:
             continue
         path = path.resolve()
-        key = str(path.relative_to(root.resolve())) if path.is_relative_to(root.resolve()) else str(path)
+        key = (path.relative_to(root.resolve()) if path.is_relative_to(root.resolve()) else path).as_posix()
         if key in found:
             continue
         imports, found[key] = _parsed(path, root.resolve())
