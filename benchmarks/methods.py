@@ -117,8 +117,17 @@ def method(name: str) -> Method:
             raise InputError(f"method {name!r}: entry point {found[0].value!r} does not load "
                              f"({type(exc).__name__}: {_first_line(exc)})") from None
     _check_plugin(name, factory)
-    source = inspect.getsourcefile(factory)  # a plug-in's own file (its package's others are not followed)
-    return Method(name, None, factory, (Path(source),) if source else ())
+    return Method(name, None, factory, _source_of(factory))
+
+
+def _source_of(factory: Factory) -> tuple[Path, ...]:
+    """A plug-in's own file, for its runs' fingerprint (its package's other modules are not
+    followed); none for a factory without one (a ``functools.partial``, a callable instance)."""
+    try:
+        source = inspect.getsourcefile(factory)
+    except TypeError:
+        source = None
+    return (Path(source),) if source else ()
 
 
 def _load(module_name: str):

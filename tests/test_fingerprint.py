@@ -40,3 +40,13 @@ def test_each_baseline_has_its_own_code_and_the_fusions_share_none_of_it():
     prints = {name: method(name).fingerprint() for name in ("sfm", "iba", "eba", "isam2", "isam2-window", "ekf")}
     assert prints["sfm"] == prints["iba"] == prints["eba"]
     assert prints["isam2"] == prints["isam2-window"] != prints["ekf"] != prints["iba"]
+
+
+def test_a_plugin_runs_record_its_own_file(tmp_path):
+    plugin = tmp_path / "my_method.py"
+    plugin.write_text("from fusion.sequence import GPSOnly\n\n\ndef factory(calibration, config):\n    return GPSOnly()\n")
+    found = method(f"{plugin}:factory")
+    assert [p.resolve() for p in found.code] == [plugin.resolve()]
+    before = found.fingerprint()
+    plugin.write_text(plugin.read_text() + "\n\ndef other():\n    return 1\n")
+    assert found.fingerprint() != before
