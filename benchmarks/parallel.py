@@ -4,7 +4,7 @@ A task is a top-level function and its arguments (both picklable). ``execute`` r
 (``jobs=1``), in a process pool, or on the Dask scheduler at ``dask_scheduler``, and calls
 ``on_done(label, result)`` as each one finishes, in the order they finish; it may return tasks that
 depend on the one just done. Resuming is the caller's: a task whose output exists is not given again,
-unless (a run) other code than now made it (``RunJob.state``).
+unless (a run) other code than now made it (``state``).
 """
 
 from __future__ import annotations
@@ -93,15 +93,16 @@ def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
     from .runner import run, write_failure
 
     spec = RunSpec.from_dict(spec_dict)
-    done = RunJob(spec, Path(scenario_dir), Path(out_dir))
-    if done.state(method(spec.method).fingerprint()) == "current":  # a task Dask re-runs because its worker
-        return json.loads(done.summary_path.read_text())                  # died before reporting it
+    code = method(spec.method).fingerprint()
+    summary = RunJob(spec, Path(scenario_dir), Path(out_dir)).summary()
+    if state(summary, code) == "current":  # a task Dask re-runs because its worker died before reporting it
+        return summary
     single_threaded_blas()
     scenario = read_scenario(scenario_dir)
     try:
-        summary, _ = run(spec, scenario, Path(out_dir), maps=False)
+        summary, _ = run(spec, scenario, Path(out_dir), maps=False, code=code)
     except Exception as exc:  # a method's failure, not the study's: recorded, counted
-        summary = write_failure(spec, scenario, exc, Path(out_dir))
+        summary = write_failure(spec, scenario, exc, Path(out_dir), code)
     return summary
 
 
@@ -129,26 +130,32 @@ class RunJob:
     def summary_path(self) -> Path:
         return self.out_dir / "summary.json"
 
-    def state(self, code: str) -> str:
-        """"missing"; "current": finished by the code whose fingerprint is ``code``; "stale": by other
-        code (it runs again); "unrecorded": finished before runs recorded their code (kept: reported,
-        delete it to run it again)."""
-        if not self.summary_path.exists():
-            return "missing"
-        made_by = json.loads(self.summary_path.read_text()).get("code")
-        return "unrecorded" if made_by is None else "current" if made_by == code else "stale"
+    def summary(self) -> dict | None:
+        """Its summary.json, None while it is not complete."""
+        return json.loads(self.summary_path.read_text()) if self.summary_path.exists() else None
 
     def task(self, label: str) -> Task:
         return Task(run_one, (self.spec.to_dict(), str(self.scenario_dir), str(self.out_dir)), label)
+
+
+def state(summary: dict | None, code: str) -> str:
+    """A run's state from its summary: "missing"; "current": finished by the code whose fingerprint is
+    ``code``; "stale": by other code (it runs again); "unrecorded": finished before runs recorded
+    their code (kept: reported, delete it to run it again)."""
+    if summary is None:
+        return "missing"
+    made_by = summary.get("code")
+    return "unrecorded" if made_by is None else "current" if made_by == code else "stale"
 
 
 def _pending(runs: Sequence[RunJob], report: Callable[[str], None]) -> tuple[list[RunJob], dict[Path, dict]]:
     """The runs to do, the longest first (missing, or finished by other code than now), and the
     summaries of the others by output directory."""
     codes = {name: method(name).fingerprint() for name in {r.spec.method for r in runs}}
-    states = [r.state(codes[r.spec.method]) for r in runs]
+    summaries = [r.summary() for r in runs]
+    states = [state(summary, codes[r.spec.method]) for r, summary in zip(runs, summaries)]
     todo = longest_first([r for r, s in zip(runs, states) if s in ("missing", "stale")])
-    done = {r.out_dir: json.loads(r.summary_path.read_text()) for r, s in zip(runs, states) if s in ("current", "unrecorded")}
+    done = {r.out_dir: summary for r, summary, s in zip(runs, summaries, states) if s in ("current", "unrecorded")}
     stale, unrecorded = states.count("stale"), states.count("unrecorded")
     if done or stale:
         report(f"{len(done)} run(s) already complete, {len(todo)} to go"
@@ -162,7 +169,7 @@ def run_jobs(runs: Sequence[RunJob], jobs: int, dask_scheduler: str | None,
              report: Callable[[str], None] = print, progress: Callable[[int], None] | None = None,
              label: Callable[[RunJob], str] = lambda r: r.spec.name) -> dict[Path, dict]:
     """Every run not complete (no summary.json) or not current (finished by other code than now:
-    ``RunJob.state``), in parallel, the longest first; returns every run's summary by its output
+    ``state``), in parallel, the longest first; returns every run's summary by its output
     directory."""
     todo, done = _pending(runs, report)
     by_label = {label(r): r for r in todo}

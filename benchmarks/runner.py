@@ -17,7 +17,7 @@
 
 Every file is written to a temporary name and renamed: an interrupted run leaves no half file, and a
 run is complete when its summary.json exists; it is current while its ``code`` is the code's now
-(``benchmarks.parallel.RunJob.state``).
+(``benchmarks.parallel.state``).
 """
 
 from __future__ import annotations
@@ -119,18 +119,21 @@ def location_stats(err: np.ndarray) -> dict:
 
 
 def run(spec: RunSpec, scenario: Scenario, out: Path, progress: Callable[[int], None] | None = None,
-        maps: bool = True) -> tuple[dict, SequenceResult]:
+        maps: bool = True, code: str | None = None) -> tuple[dict, SequenceResult]:
     """Run ``spec`` on ``scenario`` and write OUT/{trajectory.tum, trajectory.kitti, keyframes.csv,
     summary.json} (and with ``maps`` trajectory.geojson, trajectory.gpx); returns the summary and the
-    result. A signal stops it between two keyframes (nothing written)."""
+    result. A signal stops it between two keyframes (nothing written). ``code``: the fingerprint of
+    the method's code, taken before it runs (an edit made meanwhile is not what ran); by default
+    taken here."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    code = method(spec.method).fingerprint() if code is None else code
     with program.during_run():
         result = run_sequence(make_estimator(spec, scenario), scenario, progress, program.stop_requested)
-    return write_run(spec, scenario, result, out, maps), result
+    return write_run(spec, scenario, result, out, code, maps), result
 
 
-def write_failure(spec: RunSpec, scenario: Scenario, error: BaseException, out: Path) -> dict:
+def write_failure(spec: RunSpec, scenario: Scenario, error: BaseException, out: Path, code: str) -> dict:
     """summary.json of a run whose method raised (a plug-in's bug, a smoother that cannot be
     rebuilt): the run is done, a counted failure with the message and no positions (the study goes
     on with the other runs)."""
@@ -145,7 +148,7 @@ def write_failure(spec: RunSpec, scenario: Scenario, error: BaseException, out: 
         "keyframes": int(scenario.measurements.n_keyframes), "failures": int(scenario.measurements.n_keyframes),
         "statuses": {}, "registrations": [], "measurements_hash": measurements_hash(scenario),
         "reprojection_rms_px": None, "rejected_step_fraction": None, "versions": versions(),
-        "code": method(spec.method).fingerprint(),
+        "code": code,
     }
     atomic_write(out / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"))
     log.warning("%s failed: %s", spec.name, message)
@@ -159,7 +162,8 @@ def rejected_step_fraction(rows) -> float | None:
     return float(rows["rejected_steps"].sum() / tried) if tried else None
 
 
-def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Path, maps: bool = True) -> dict:
+def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Path, code: str,
+              maps: bool = True) -> dict:
     """The files of a run, with its errors against the GPS and the ground truth (``maps``: the track
     as GeoJSON and GPX too; a study's runs leave them out)."""
     positions = result.trajectory.positions
@@ -181,7 +185,7 @@ def write_run(spec: RunSpec, scenario: Scenario, result: SequenceResult, out: Pa
         "registrations": result.registrations, "measurements_hash": measurements_hash(scenario),
         "reprojection_rms_px": None if result.map is None else reprojection_rms(scenario, result.map),
         "rejected_step_fraction": rejected_step_fraction(rows),
-        **result.gps.info(), **result.extra, "versions": versions(), "code": method(spec.method).fingerprint(),
+        **result.gps.info(), **result.extra, "versions": versions(), "code": code,
     }
     if result.map is not None:
         m = result.map
