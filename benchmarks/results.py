@@ -157,8 +157,9 @@ def study(folder: Path, title: str, command: str) -> list[str]:
     if meta.exists():
         data = json.loads(meta.read_text())
         config = data["config"]
+        run_s = pd.read_csv(folder / "study.csv").wall_s.sum()  # a resumed study's wall_s is its last part's
         parts[-1] += (f": {', '.join(config['drives'])}, seeds 1-{config['seeds']}, {data['runs']} runs, "
-                      f"{data['wall_s'] / 60:.0f} min")
+                      f"{run_s / 3600:.1f} h of run time, one core per run")
     summary = pd.read_csv(folder / "summary.csv")
     if folder.name not in ("study_quick", LIMIT) and summary.method.str.contains("markov").any():
         parts += ["", EARLIER_MARKOV]

@@ -128,7 +128,8 @@ def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame
         "# Study: every method on many worlds", "",
         f"{len(rows)} runs: drives {', '.join(drives)}; seeds 1-{config.seeds} per drive; "
         f"methods {', '.join(config.methods)}; k = {', '.join(map(str, config.k))} "
-        f"(every method at k = {k1}, the fusion BAs and sfm at the others). Wall time {wall:.0f} s.", "",
+        f"(every method at k = {k1}, the fusion BAs and sfm at the others). Wall time {wall:.0f} s; the runs "
+        f"took {rows.wall_s.sum():.0f} s in all (a resumed study's wall time counts only what it ran).", "",
         "m_gt: mean location error against ground truth (m) of a run; ratio: m_gt over the GPS's m_gt in "
         "the same world; CIs: 95 % bootstrap (BCa) of the mean over worlds; failure: a map reset or a "
         "maximum error above 30 m (counted, never dropped); image ratio: the RMS reprojection error of the "
