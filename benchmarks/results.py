@@ -30,8 +30,8 @@ LIMIT = "study_limit"  # the reference whose limit.csv the README's limits table
 STUDIES = [
     ("study_quick", "The quick study (CI checks it)", "gpsfusion study --quick --jobs 2 --out DIR"),
     (LIMIT, "The limit study: every default method beside the limits of this camera and this GPS",
-     "gpsfusion study --methods sfm --jobs 2 --out DIR; gpsfusion study --drives quick,kitti07 --jobs 2 --out DIR; "
-     "python -m benchmarks.limit --study DIR"),
+     "gpsfusion study --methods sfm --jobs 2 --out DIR; gpsfusion study --drives quick,kitti07,suburban --jobs 2 "
+     "--out DIR; python -m benchmarks.limit --study DIR"),
     ("study", "Short drives, the paper's methods and the white baselines at k = 40 and 30, 10 seeds",
      "gpsfusion study --drives quick,kitti07 --methods sfm,gps,uba,iba,eba,isam2,isam2-window,ekf --k 40,30 "
      "--jobs 2 --out DIR (and sigma_sweep = [0.5, 2, 4] in a --config)"),
