@@ -22,7 +22,12 @@ Over every world of a study directory (``gpsfusion study --out DIR``) with the r
    (interpolated at the keyframes, as the "gps" method), per world, the median over the drive's
    worlds: the metric of the study's ``median / GPS``.
 
-Writes DIR/limit.csv (one row per drive: the fit and the limits), DIR/limit_fit.csv (measured and
+4. The tails: the share of the 10 s windows' squared shape residual in their worst 5 %, measured
+   and for the fitted model (``worst_share``). The model is Gaussian; where a few windows hold most
+   of the measured error, its limits are pessimistic (the SfM is better than the model elsewhere) and
+   a method can go below them, as the study's report then says.
+
+Writes DIR/limit.csv (one row per drive: the fit, the tails and the limits), DIR/limit_fit.csv (measured and
 modelled shape RMS per drive and horizon) and DIR/truth_image.csv (the image side of the truth:
 the RMS reprojection error of the true poses and points over the observations the SfM's final map
 kept, against the map's own; the SfM's points absorb part of the pixel noise, so a bound e < e_t
@@ -54,6 +59,12 @@ from .simulate import SimulationConfig
 
 HORIZONS = (10.0, 30.0, 60.0, 120.0, 240.0)
 UNIT = 1e-3  # the unit responses' rates: small enough for the response to be linear in the variance
+# The tails of the SfM's shape error: the share of the 10 s windows' squared residual in their worst
+# 5 %, measured and for the fitted model. A model fitted to mean squares that a few windows dominate
+# (the SfM losing its scale in a slow turn, say) makes the SfM worse than it is elsewhere: its limits
+# are then pessimistic, and a method can go below them.
+TAIL_HORIZON, WORST_FRACTION = 10.0, 0.05
+TAIL = f"shape_{TAIL_HORIZON:.0f}s_worst{100 * WORST_FRACTION:.0f}pc_share"  # limit.csv's columns
 
 
 # --- the SfM's shape ---------------------------------------------------------------------------------
@@ -63,6 +74,22 @@ def _windows(t: np.ndarray, horizon: float):
         yield (t >= start) & (t < start + horizon)
 
 
+def _window_residuals(t: np.ndarray, xy: np.ndarray, truth: np.ndarray, horizon: float):
+    """Per window of ``horizon`` seconds (every half horizon) and trajectory of ``xy`` ((m, 3), or
+    (n, m, 3)): the window's mask and the horizontal residuals (k, 2) after the best similarity onto
+    ``truth``. A window without horizontal motion (a stop) has no similarity and is left out."""
+    batch = xy if xy.ndim == 3 else xy[None]
+    for m in _windows(t, horizon):
+        if m.sum() < 3:
+            continue
+        for trajectory in batch:
+            try:
+                fit = fit_heading_scale(trajectory[m], truth[m])
+            except FusionError:
+                continue
+            yield m, (fit.apply(trajectory[m]) - truth[m])[:, :2]
+
+
 def shape_squares(t: np.ndarray, xy: np.ndarray, truth: np.ndarray, horizon: float) -> tuple[np.ndarray, int]:
     """The sums of squared residuals (m^2) of ``xy`` after the best horizontal similarity onto
     ``truth`` per window of ``horizon`` seconds, along and across the true path's direction (2,),
@@ -70,25 +97,30 @@ def shape_squares(t: np.ndarray, xy: np.ndarray, truth: np.ndarray, horizon: flo
     leading axis of trajectories (n, m, 3)."""
     if horizon > t[-1] - t[0]:
         return np.full(2, np.nan), 0
-    xy = np.asarray(xy)
-    batch = xy if xy.ndim == 3 else xy[None]
     tangent = np.gradient(truth[:, :2], axis=0)
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
     normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
     squared, n = np.zeros(2), 0
-    for m in _windows(t, horizon):
-        if m.sum() < 3:
-            continue
-        for trajectory in batch:
-            try:
-                fit = fit_heading_scale(trajectory[m], truth[m])
-            except FusionError:  # a window without horizontal motion (a stop)
-                continue
-            residual = (fit.apply(trajectory[m]) - truth[m])[:, :2]
-            squared += [np.sum(np.einsum("ij,ij->i", residual, tangent[m]) ** 2),
-                        np.sum(np.einsum("ij,ij->i", residual, normal[m]) ** 2)]
-            n += int(m.sum())
+    for m, residual in _window_residuals(t, np.asarray(xy), truth, horizon):
+        squared += [np.sum(np.einsum("ij,ij->i", residual, tangent[m]) ** 2),
+                    np.sum(np.einsum("ij,ij->i", residual, normal[m]) ** 2)]
+        n += int(m.sum())
     return squared, n
+
+
+def window_squares(t: np.ndarray, xy: np.ndarray, truth: np.ndarray, horizon: float) -> np.ndarray:
+    """Each window's (and trajectory's) sum of squared shape residuals (m^2), as ``shape_squares``
+    pools them."""
+    return np.array([np.sum(r**2) for _, r in _window_residuals(t, np.asarray(xy), truth, horizon)])
+
+
+def worst_share(squares: np.ndarray, fraction: float = WORST_FRACTION) -> float:
+    """The share of the squared shape residual held by the worst ``fraction`` of the windows: near
+    ``fraction`` for errors alike in every window, near 1 when a few windows hold them all."""
+    squares = np.sort(np.asarray(squares, float))[::-1]
+    if not len(squares) or squares.sum() <= 0:
+        return float("nan")
+    return float(squares[: max(1, round(fraction * len(squares)))].sum() / squares.sum())
 
 
 def shape_rms(t: np.ndarray, xy: np.ndarray, truth: np.ndarray, horizon: float) -> float:
@@ -278,11 +310,13 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
         by_drive.setdefault(drive, []).append((int(world_seed), read_scenario(study / "worlds" / path.parent.parent.name),
                                                path.parent))
     rng = np.random.default_rng(seed)
+    tail_rng = np.random.default_rng([seed, 1])  # the tails' model draws, apart from the limits' own
     rows, fit_rows, images = [], [], []
     for drive, worlds in sorted(by_drive.items()):
         squares = np.zeros((len(HORIZONS), 2))
         counts = np.zeros(len(HORIZONS))
         responses = np.zeros((3, len(HORIZONS), 2))
+        measured_windows = []
         for world_seed, scenario, run in worlds:
             trajectory = read_tum(run / "trajectory.tum")
             truth = scenario.keyframe_groundtruth().positions.copy()
@@ -293,6 +327,7 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
                 if n:
                     squares[h] += sq
                     counts[h] += n
+            measured_windows.append(window_squares(trajectory.t, xy, truth, TAIL_HORIZON))
             responses += unit_responses(Path2D.of_scenario(scenario), rng, 4) / len(worlds)
             image = truth_image(scenario, run)
             if image is not None:
@@ -304,6 +339,11 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
         for h, horizon in enumerate(HORIZONS):
             fit_rows.append({"drive": drive, "horizon_s": horizon, "measured_shape_rms_m": np.sqrt(measured[h]),
                              "modelled_shape_rms_m": np.sqrt(modelled[h]) if np.isfinite(measured[h]) else np.nan})
+        modelled_windows = []
+        for _, scenario, _ in worlds:
+            path = Path2D.of_scenario(scenario)
+            modelled_windows.append(window_squares(path.t, integrate(path, *sfm_motion(path, drift, tail_rng, 4)),
+                                                   np.column_stack([path.xy, np.zeros(len(path.t))]), TAIL_HORIZON))
         world_rows = [world_limits(scenario, drift, rng, replicates) for _, scenario, _ in worlds]
         frame = pd.DataFrame(world_rows)
         rows.append({
@@ -313,6 +353,8 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
             **{f"shape_rms_{int(h)}s_measured": np.sqrt(measured[i]) for i, h in enumerate(HORIZONS)},
             **{f"shape_rms_{int(h)}s_modelled": np.sqrt(modelled[i]) if np.isfinite(measured[i]) else np.nan
                for i, h in enumerate(HORIZONS)},
+            f"{TAIL}_measured": worst_share(np.concatenate(measured_windows)),
+            f"{TAIL}_modelled": worst_share(np.concatenate(modelled_windows)),
             "gps_m": frame.gps_m.mean(), "smoother_m": frame.smoother_m.mean(), "filter_m": frame.filter_m.mean(),
             "smoother_limit": float(frame.smoother_ratio.median()), "filter_limit": float(frame.filter_ratio.median()),
             "smoother_limit_mean": float(frame.smoother_ratio.mean()), "filter_limit_mean": float(frame.filter_ratio.mean()),
@@ -337,7 +379,9 @@ def main(argv: list[str] | None = None) -> None:
     for row in table.itertuples():
         print(f"{row.drive}: SfM drift per sqrt(m) heading {row.heading_rw_rad_per_sqrt_m:.2e} rad, scale "
               f"{row.scale_rw_per_sqrt_m:.2e}, position {row.position_rw_m_per_sqrt_m:.2e} m; limits (median over "
-              f"{row.worlds} worlds, x the GPS's error): smoother {row.smoother_limit:.3f}, filter {row.filter_limit:.3f}")
+              f"{row.worlds} worlds, x the GPS's error): smoother {row.smoother_limit:.3f}, filter {row.filter_limit:.3f}; "
+              f"the worst 5 % of 10 s windows hold {getattr(row, TAIL + '_measured'):.0%} of the SfM's squared shape "
+              f"error ({getattr(row, TAIL + '_modelled'):.0%} for the model)")
     print(fit.pivot(index="drive", columns="horizon_s", values=["measured_shape_rms_m", "modelled_shape_rms_m"])
           .round(2).to_string())
     if (args.study / "study.json").exists():  # the study's report shows the limits beside its methods

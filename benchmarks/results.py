@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .limit import TAIL
 from .reproduce import PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE3, PAPER_TABLE4, REFERENCE
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -206,7 +207,8 @@ def readme_table(reference: Path = REFERENCE) -> str:
 def readme_limits(reference: Path = REFERENCE) -> str:
     """The README's limits table: per drive, the SfM drift model fitted to the SfM-alone runs (random
     walks per metre driven of its heading and log-scale, a white position error per metre), its fit
-    (shape RMS after a horizontal similarity, measured / modelled) and the two limits."""
+    (shape RMS after a horizontal similarity, measured / modelled), its tails (the share of the squared
+    shape error in the worst 5 % of 10 s windows, measured / modelled) and the two limits."""
     limit = pd.read_csv(reference / LIMIT / "limit.csv")
     fit = {s: [f"{m:.2f} / {d:.2f}" if np.isfinite(m) else "" for m, d in
                zip(limit[f"shape_rms_{s}s_measured"], limit[f"shape_rms_{s}s_modelled"])] for s in (10, 30, 60, 120)}
@@ -215,6 +217,8 @@ def readme_limits(reference: Path = REFERENCE) -> str:
         "heading (mrad/sqrt m)": 1e3 * limit.heading_rw_rad_per_sqrt_m, "scale (1/sqrt m)": limit.scale_rw_per_sqrt_m,
         "position (m/sqrt m)": limit.position_rw_m_per_sqrt_m,
         **{f"shape {s} s (m)": v for s, v in fit.items()},
+        "worst 5 % of 10 s windows": [f"{m:.0%} / {d:.0%}" for m, d in zip(limit[f"{TAIL}_measured"],
+                                                                        limit[f"{TAIL}_modelled"])],
         "smoother limit": limit.smoother_limit, "filter limit": limit.filter_limit}))
 
 

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from benchmarks.gps_model import GPSModel
-from benchmarks.limit import Path2D, fit_drift, gps_draws, integrate, run_filter, sfm_motion, shape_squares, unit_responses
+from benchmarks.limit import (Path2D, fit_drift, gps_draws, integrate, run_filter, sfm_motion, shape_squares, unit_responses,
+                              window_squares, worst_share)
 from fusion.sequence.drift_filter import GPSNoise, SfMDrift
 
 
@@ -71,6 +72,26 @@ def test_the_fit_recovers_the_drift_it_was_given():
     assert fitted.heading == pytest.approx(given.heading, rel=0.2)
     assert fitted.scale == pytest.approx(given.scale, rel=0.2)
     assert fitted.position < 0.2 * given.heading * np.sqrt(10.0)  # no white term where there is none
+
+
+def test_the_tails_tell_a_few_broken_windows_from_the_models_drift():
+    """The share of the squared shape error in the worst 5 % of 10 s windows: two sets of
+    trajectories drawn from one drift give the same share (within 0.05), well below 1; the same
+    trajectories with the scale lost for 5 s in one place (the SfM in a slow turn) give most of it
+    to the few windows there."""
+    path = city_path(seconds=600.0)
+    truth = np.column_stack([path.xy, np.zeros(len(path.t))])
+    drift = SfMDrift(0.003, 0.006, 0.0)
+    rng = np.random.default_rng(5)
+    first, second = (integrate(path, *sfm_motion(path, drift, rng, 8)) for _ in range(2))
+    share = worst_share(window_squares(path.t, first, truth, 10.0))
+    assert share == pytest.approx(worst_share(window_squares(path.t, second, truth, 10.0)), abs=0.05)
+    assert share < 0.6
+    turns, steps = sfm_motion(path, drift, rng, 8)
+    lost = (path.t[1:] >= 250.0) & (path.t[1:] < 255.0)  # on the move (the path stops in 200-210 s)
+    steps[:, lost] *= 0.5  # half the motion for 5 s
+    broken = window_squares(path.t, integrate(path, turns, steps), truth, 10.0)
+    assert worst_share(broken) > 0.8
 
 
 def test_the_pipelines_filter_is_the_limits_filter():
