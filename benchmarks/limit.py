@@ -316,7 +316,7 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
         squares = np.zeros((len(HORIZONS), 2))
         counts = np.zeros(len(HORIZONS))
         responses = np.zeros((3, len(HORIZONS), 2))
-        measured_windows = []
+        measured_windows, paths = [], []
         for world_seed, scenario, run in worlds:
             trajectory = read_tum(run / "trajectory.tum")
             truth = scenario.keyframe_groundtruth().positions.copy()
@@ -328,7 +328,8 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
                     squares[h] += sq
                     counts[h] += n
             measured_windows.append(window_squares(trajectory.t, xy, truth, TAIL_HORIZON))
-            responses += unit_responses(Path2D.of_scenario(scenario), rng, 4) / len(worlds)
+            paths.append(Path2D.of_scenario(scenario))
+            responses += unit_responses(paths[-1], rng, 4) / len(worlds)
             image = truth_image(scenario, run)
             if image is not None:
                 images.append({"drive": drive, "seed": world_seed, "method": method, **image})
@@ -339,11 +340,9 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
         for h, horizon in enumerate(HORIZONS):
             fit_rows.append({"drive": drive, "horizon_s": horizon, "measured_shape_rms_m": np.sqrt(measured[h]),
                              "modelled_shape_rms_m": np.sqrt(modelled[h]) if np.isfinite(measured[h]) else np.nan})
-        modelled_windows = []
-        for _, scenario, _ in worlds:
-            path = Path2D.of_scenario(scenario)
-            modelled_windows.append(window_squares(path.t, integrate(path, *sfm_motion(path, drift, tail_rng, 4)),
-                                                   np.column_stack([path.xy, np.zeros(len(path.t))]), TAIL_HORIZON))
+        modelled_windows = [window_squares(path.t, integrate(path, *sfm_motion(path, drift, tail_rng, 4)),
+                                           np.column_stack([path.xy, np.zeros(len(path.t))]), TAIL_HORIZON)
+                            for path in paths]
         world_rows = [world_limits(scenario, drift, rng, replicates) for _, scenario, _ in worlds]
         frame = pd.DataFrame(world_rows)
         rows.append({
