@@ -12,7 +12,9 @@ Over every world of a study directory (``gpsfusion study --out DIR``) with the r
    fitted per drive to those shape residuals by the *same* fit applied to the model's own
    trajectories along each world's true path (Monte Carlo; the expected squared residual is linear
    in the three variances, so the fit is a non-negative least squares on the unit responses). The
-   fit is shown: measured against modelled shape RMS at each L.
+   fit is shown: measured against modelled shape RMS at each L. A world whose SfM broke (its 10 s
+   shape mean square ``BROKEN`` times the model of the drive's other worlds, or more) is left out of
+   the fit and named in limit.csv (``broken_worlds``); the model is the other worlds'.
 3. The limits, by Monte Carlo of the models over each world's true path, keyframe times and real fix
    times: the SfM's motion drawn from the fitted model, the GPS's error from the world's
    ``GPSModel`` as simulated (urban-canyon excursions included), and the extended Kalman filter and
@@ -23,9 +25,9 @@ Over every world of a study directory (``gpsfusion study --out DIR``) with the r
    worlds: the metric of the study's ``median / GPS``.
 
 4. The tails: the share of the 10 s windows' squared shape residual in their worst 5 %, measured
-   and for the fitted model (``worst_share``). The model is Gaussian; where a few windows hold most
-   of the measured error, its limits are pessimistic (the SfM is better than the model elsewhere) and
-   a method can go below them, as the study's report then says.
+   and for the fitted model (``worst_share``), over the worlds of the fit. The model is Gaussian;
+   where a few windows hold most of the measured error, its limits are pessimistic (the SfM is
+   better than the model elsewhere) and a method can go below them, as the study's report then says.
 
 Writes DIR/limit.csv (one row per drive: the fit, the tails and the limits), DIR/limit_fit.csv (measured and
 modelled shape RMS per drive and horizon) and DIR/truth_image.csv (the image side of the truth:
@@ -64,6 +66,11 @@ UNIT = 1e-3  # the unit responses' rates: small enough for the response to be li
 # (the SfM losing its scale in a slow turn, say) makes the SfM worse than it is elsewhere: its limits
 # are then pessimistic, and a method can go below them.
 TAIL_HORIZON, WORST_FRACTION = 10.0, 0.05
+# A world whose SfM broke (lost its scale at the start, say) is not of the drive's error model: its
+# 10 s shape mean square is this many times the model of the drive's other worlds (or more). Under the
+# model itself, the largest of 10 worlds was at most 3.6 times it in 45 simulated studies along the
+# quick and suburban drives' paths (tests/test_limit.py checks half of BROKEN); suburban's world 7 is at 48.
+BROKEN = 10.0
 TAIL = f"shape_{TAIL_HORIZON:.0f}s_worst{100 * WORST_FRACTION:.0f}pc_share"  # limit.csv's columns
 
 
@@ -212,6 +219,52 @@ def fit_drift(measured: np.ndarray, responses: np.ndarray) -> SfMDrift:
     return SfMDrift(*np.sqrt(variances))
 
 
+@dataclass(frozen=True)
+class WorldShape:
+    """One world's SfM shape residuals, measured (``squares``: their sums along and across the path
+    (horizons, 2), over ``counts`` positions (horizons,)), and the model's unit responses along its
+    path (``unit_responses``)."""
+
+    squares: np.ndarray
+    counts: np.ndarray
+    responses: np.ndarray
+
+    def ratio(self, drift: SfMDrift) -> float:
+        """The world's measured mean square at the shortest horizon over the ``drift`` model's."""
+        modelled = np.einsum("tc,t->", self.responses[:, 0], np.array([drift.heading, drift.scale, drift.position]) ** 2)
+        return float(self.squares[0].sum() / self.counts[0] / modelled) if self.counts[0] and modelled > 0 else np.nan
+
+
+def fit_worlds(shapes: list[WorldShape]) -> tuple[SfMDrift, np.ndarray, np.ndarray]:
+    """The drift fitted to the worlds' pooled shape (``fit_drift``), with the pooled measured mean
+    squares (horizons, 2) and the mean unit responses it was fitted to."""
+    squares = np.zeros((len(HORIZONS), 2))
+    counts = np.zeros(len(HORIZONS))
+    responses = np.zeros((3, len(HORIZONS), 2))
+    for shape in shapes:
+        squares[shape.counts > 0] += shape.squares[shape.counts > 0]
+        counts += shape.counts
+        responses += shape.responses / len(shapes)
+    measured = np.where(counts[:, None] > 0, squares / np.maximum(counts, 1)[:, None], np.nan)
+    return fit_drift(measured, responses), measured, responses
+
+
+def broken_worlds(shapes: list[WorldShape], threshold: float = BROKEN) -> list[int]:
+    """The worlds whose SfM broke (their indices): one at a time, the world furthest above the model
+    fitted to the others, while its shape's mean square at 10 s is more than ``threshold`` times
+    that model's. The drive's model is the other worlds'; a broken world's limits use it too (the
+    drive's limit is a median over its worlds)."""
+    broken: list[int] = []
+    while len(shapes) - len(broken) > 2:
+        kept = [i for i in range(len(shapes)) if i not in broken]
+        ratios = {i: shapes[i].ratio(fit_worlds([shapes[j] for j in kept if j != i])[0]) for i in kept}
+        worst = max(ratios, key=lambda i: np.nan_to_num(ratios[i], nan=-1.0))
+        if not ratios[worst] > threshold:
+            break
+        broken.append(worst)
+    return sorted(broken)
+
+
 # --- the limits ------------------------------------------------------------------------------------
 def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.ndarray, fixes: np.ndarray,
                noise: GPSNoise, drift: SfMDrift, heading0: np.ndarray, heading_sigma: float = 0.05,
@@ -256,14 +309,19 @@ def gps_draws(model: GPSModel, fix_t: np.ndarray, truth_at_fixes: np.ndarray, rn
 
 
 def world_limits(scenario: Scenario, drift: SfMDrift, rng: np.random.Generator, n: int) -> dict:
-    """A world's mean horizontal errors at the keyframes (m): the GPS's (interpolated), the filter's
-    and the smoother's, averaged over ``n`` draws of the models; and their ratios to the GPS's."""
+    """A world's limits (``path_limits``) along its true path, at its real fix times, with its GPS model."""
     path = Path2D.of_scenario(scenario)
-    model = SimulationConfig.from_dict(scenario.config).gps
-    noise = GPSNoise(model.tau, model.sigma_markov, model.sigma_white)
     fix_t = scenario.gps_t[(scenario.gps_t >= path.t[0] - 1.0) & (scenario.gps_t <= path.t[-1] + 1.0)]
     truth_at_fixes = scenario.groundtruth.position_at(np.clip(fix_t, scenario.groundtruth.t[0],
                                                               scenario.groundtruth.t[-1]))[:, :2]
+    return path_limits(path, fix_t, truth_at_fixes, SimulationConfig.from_dict(scenario.config).gps, drift, rng, n)
+
+
+def path_limits(path: Path2D, fix_t: np.ndarray, truth_at_fixes: np.ndarray, model: GPSModel, drift: SfMDrift,
+                rng: np.random.Generator, n: int) -> dict:
+    """The mean horizontal errors at the keyframes (m): the GPS's (interpolated), the filter's and the
+    smoother's, averaged over ``n`` draws of the models; and their ratios to the GPS's."""
+    noise = GPSNoise(model.tau, model.sigma_markov, model.sigma_white)
     fixes = gps_draws(model, fix_t, truth_at_fixes, rng, n)
     turns, steps = sfm_motion(path, drift, rng, n, scale0=0.05)
     heading0 = path.heading[0] + 0.05 * rng.standard_normal(n)  # the map's heading at the start (registered)
@@ -313,36 +371,31 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
     tail_rng = np.random.default_rng([seed, 1])  # the tails' model draws, apart from the limits' own
     rows, fit_rows, images = [], [], []
     for drive, worlds in sorted(by_drive.items()):
-        squares = np.zeros((len(HORIZONS), 2))
-        counts = np.zeros(len(HORIZONS))
-        responses = np.zeros((3, len(HORIZONS), 2))
-        measured_windows, paths = [], []
+        shapes, measured_windows, paths = [], [], []
         for world_seed, scenario, run in worlds:
             trajectory = read_tum(run / "trajectory.tum")
             truth = scenario.keyframe_groundtruth().positions.copy()
             xy = trajectory.positions.copy()
             xy[:, 2], truth[:, 2] = 0.0, 0.0
-            for h, horizon in enumerate(HORIZONS):
-                sq, n = shape_squares(trajectory.t, xy, truth, horizon)
-                if n:
-                    squares[h] += sq
-                    counts[h] += n
+            fitted = [shape_squares(trajectory.t, xy, truth, horizon) for horizon in HORIZONS]
             measured_windows.append(window_squares(trajectory.t, xy, truth, TAIL_HORIZON))
             paths.append(Path2D.of_scenario(scenario))
-            responses += unit_responses(paths[-1], rng, 4) / len(worlds)
+            shapes.append(WorldShape(np.array([sq for sq, _ in fitted]), np.array([n for _, n in fitted], float),
+                                     unit_responses(paths[-1], rng, 4)))
             image = truth_image(scenario, run)
             if image is not None:
                 images.append({"drive": drive, "seed": world_seed, "method": method, **image})
-        measured = np.where(counts[:, None] > 0, squares / np.maximum(counts, 1)[:, None], np.nan)
-        drift = fit_drift(measured, responses)
+        broken = broken_worlds(shapes)
+        kept = [i for i in range(len(worlds)) if i not in broken]
+        drift, measured, responses = fit_worlds([shapes[i] for i in kept])
         modelled = np.einsum("thc,t->h", responses, np.array([drift.heading, drift.scale, drift.position]) ** 2)
         measured = measured.sum(axis=1)  # along + across: the shape's mean square
         for h, horizon in enumerate(HORIZONS):
             fit_rows.append({"drive": drive, "horizon_s": horizon, "measured_shape_rms_m": np.sqrt(measured[h]),
                              "modelled_shape_rms_m": np.sqrt(modelled[h]) if np.isfinite(measured[h]) else np.nan})
-        modelled_windows = [window_squares(path.t, integrate(path, *sfm_motion(path, drift, tail_rng, 4)),
-                                           np.column_stack([path.xy, np.zeros(len(path.t))]), TAIL_HORIZON)
-                            for path in paths]
+        modelled_windows = [window_squares(paths[i].t, integrate(paths[i], *sfm_motion(paths[i], drift, tail_rng, 4)),
+                                           np.column_stack([paths[i].xy, np.zeros(len(paths[i].t))]), TAIL_HORIZON)
+                            for i in kept]
         world_rows = [world_limits(scenario, drift, rng, replicates) for _, scenario, _ in worlds]
         frame = pd.DataFrame(world_rows)
         rows.append({
@@ -352,7 +405,8 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
             **{f"shape_rms_{int(h)}s_measured": np.sqrt(measured[i]) for i, h in enumerate(HORIZONS)},
             **{f"shape_rms_{int(h)}s_modelled": np.sqrt(modelled[i]) if np.isfinite(measured[i]) else np.nan
                for i, h in enumerate(HORIZONS)},
-            f"{TAIL}_measured": worst_share(np.concatenate(measured_windows)),
+            "broken_worlds": " ".join(str(worlds[i][0]) for i in broken),
+            f"{TAIL}_measured": worst_share(np.concatenate([measured_windows[i] for i in kept])),
             f"{TAIL}_modelled": worst_share(np.concatenate(modelled_windows)),
             "gps_m": frame.gps_m.mean(), "smoother_m": frame.smoother_m.mean(), "filter_m": frame.filter_m.mean(),
             "smoother_limit": float(frame.smoother_ratio.median()), "filter_limit": float(frame.filter_ratio.median()),
@@ -380,7 +434,8 @@ def main(argv: list[str] | None = None) -> None:
               f"{row.scale_rw_per_sqrt_m:.2e}, position {row.position_rw_m_per_sqrt_m:.2e} m; limits (median over "
               f"{row.worlds} worlds, x the GPS's error): smoother {row.smoother_limit:.3f}, filter {row.filter_limit:.3f}; "
               f"the worst 5 % of 10 s windows hold {getattr(row, TAIL + '_measured'):.0%} of the SfM's squared shape "
-              f"error ({getattr(row, TAIL + '_modelled'):.0%} for the model)")
+              f"error ({getattr(row, TAIL + '_modelled'):.0%} for the model)"
+              + (f"; worlds whose SfM broke (not of the model): {row.broken_worlds}" if row.broken_worlds else ""))
     print(fit.pivot(index="drive", columns="horizon_s", values=["measured_shape_rms_m", "modelled_shape_rms_m"])
           .round(2).to_string())
     if (args.study / "study.json").exists():  # the study's report shows the limits beside its methods

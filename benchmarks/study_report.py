@@ -91,14 +91,16 @@ def limits_section(out: Path, summary: pd.DataFrame) -> list[str]:
     path = out / "limit.csv"
     if not path.exists():
         return []
-    limit = pd.read_csv(path).set_index("drive")
+    limit = pd.read_csv(path, dtype={"broken_worlds": str}).set_index("drive")
     parts = ["## The limits of this camera and this GPS", "",
              "`python -m benchmarks.limit --study DIR`: the SfM's error model (random walks per sqrt(m) of its "
-             "heading and scale, a white position term) fitted to the SfM-alone runs' shape residuals, and by "
+             "heading and scale, a white position term) fitted to the SfM-alone runs' shape residuals (but those of "
+             "a world whose SfM broke, listed), and by "
              "Monte Carlo of that model and of each world's GPS model the ratio to the GPS's error that the "
              "optimal smoother (offline) and filter (online) reach (median over the drive's worlds).", "",
-             markdown_table(limit.reset_index()[["drive", "worlds", "heading_rw_rad_per_sqrt_m", "scale_rw_per_sqrt_m",
-                                                 "position_rw_m_per_sqrt_m", "smoother_limit", "filter_limit"]]), ""]
+             markdown_table(limit.reset_index()[["drive", "worlds", "broken_worlds", "heading_rw_rad_per_sqrt_m",
+                                                 "scale_rw_per_sqrt_m", "position_rw_m_per_sqrt_m", "smoother_limit",
+                                                 "filter_limit"]].fillna({"broken_worlds": ""})), ""]
     fit = out / "limit_fit.csv"
     if fit.exists():
         table = pd.read_csv(fit)

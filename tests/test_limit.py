@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from benchmarks.gps_model import GPSModel
-from benchmarks.limit import (Path2D, fit_drift, gps_draws, integrate, run_filter, sfm_motion, shape_squares, unit_responses,
-                              window_squares, worst_share)
+from benchmarks.limit import (BROKEN, HORIZONS, Path2D, WorldShape, broken_worlds, fit_drift, fit_worlds, gps_draws, integrate, run_filter,
+                              sfm_motion, shape_squares, unit_responses, window_squares, worst_share)
 from fusion.sequence.drift_filter import GPSNoise, SfMDrift
 
 
@@ -92,6 +92,33 @@ def test_the_tails_tell_a_few_broken_windows_from_the_models_drift():
     steps[:, lost] *= 0.5  # half the motion for 5 s
     broken = window_squares(path.t, integrate(path, turns, steps), truth, 10.0)
     assert worst_share(broken) > 0.8
+
+
+def test_a_world_whose_sfm_broke_is_told_from_the_models_spread():
+    """Five studies of 10 worlds drawn from one drift: no world is broken, and the largest world's
+    10 s mean square is under half BROKEN times the model of the others. The same worlds with
+    one SfM losing 70 % of its motion for 5 s: that world, and only it, is broken."""
+    path = city_path(seconds=120.0)
+    truth = np.column_stack([path.xy, np.zeros(len(path.t))])
+    drift = SfMDrift(0.0015, 0.008, 0.0)
+    rng = np.random.default_rng(8)
+    responses = unit_responses(path, rng, 4)
+
+    def shape(turns, steps):
+        fitted = [shape_squares(path.t, integrate(path, turns, steps), truth, h) for h in HORIZONS]
+        return WorldShape(np.array([sq for sq, _ in fitted]), np.array([n for _, n in fitted], float), responses)
+
+    for _ in range(5):
+        motions = [sfm_motion(path, drift, rng, 1) for _ in range(10)]
+        shapes = [shape(*motion) for motion in motions]
+        assert broken_worlds(shapes) == []
+        ratios = [shapes[i].ratio(fit_worlds([s for j, s in enumerate(shapes) if j != i])[0]) for i in range(10)]
+        assert max(ratios) < BROKEN / 2
+    turns, steps = motions[3]
+    steps = steps.copy()
+    steps[:, (path.t[1:] >= 40.0) & (path.t[1:] < 45.0)] *= 0.3  # 70 % of the motion lost for 5 s
+    shapes[3] = shape(turns, steps)
+    assert broken_worlds(shapes) == [3]
 
 
 def test_the_pipelines_filter_is_the_limits_filter():
