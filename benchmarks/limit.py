@@ -229,10 +229,22 @@ class WorldShape:
     counts: np.ndarray
     responses: np.ndarray
 
+    @classmethod
+    def measure(cls, t: np.ndarray, xy: np.ndarray, truth: np.ndarray, responses: np.ndarray) -> "WorldShape":
+        """The shape of a trajectory ``xy`` (m, 3) against ``truth`` at every horizon (``shape_squares``)."""
+        fitted = [shape_squares(t, xy, truth, horizon) for horizon in HORIZONS]
+        return cls(np.array([sq for sq, _ in fitted]), np.array([n for _, n in fitted], float), responses)
+
     def ratio(self, drift: SfMDrift) -> float:
         """The world's measured mean square at the shortest horizon over the ``drift`` model's."""
-        modelled = np.einsum("tc,t->", self.responses[:, 0], np.array([drift.heading, drift.scale, drift.position]) ** 2)
+        modelled = modelled_squares(self.responses, drift)[0]
         return float(self.squares[0].sum() / self.counts[0] / modelled) if self.counts[0] and modelled > 0 else np.nan
+
+
+def modelled_squares(responses: np.ndarray, drift: SfMDrift) -> np.ndarray:
+    """The model's mean squared shape residual per horizon (along + across the path), from the unit
+    ``responses`` (3, horizons, 2)."""
+    return np.einsum("thc,t->h", responses, np.array([drift.heading, drift.scale, drift.position]) ** 2)
 
 
 def fit_worlds(shapes: list[WorldShape]) -> tuple[SfMDrift, np.ndarray, np.ndarray]:
@@ -377,18 +389,16 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
             truth = scenario.keyframe_groundtruth().positions.copy()
             xy = trajectory.positions.copy()
             xy[:, 2], truth[:, 2] = 0.0, 0.0
-            fitted = [shape_squares(trajectory.t, xy, truth, horizon) for horizon in HORIZONS]
             measured_windows.append(window_squares(trajectory.t, xy, truth, TAIL_HORIZON))
             paths.append(Path2D.of_scenario(scenario))
-            shapes.append(WorldShape(np.array([sq for sq, _ in fitted]), np.array([n for _, n in fitted], float),
-                                     unit_responses(paths[-1], rng, 4)))
+            shapes.append(WorldShape.measure(trajectory.t, xy, truth, unit_responses(paths[-1], rng, 4)))
             image = truth_image(scenario, run)
             if image is not None:
                 images.append({"drive": drive, "seed": world_seed, "method": method, **image})
         broken = broken_worlds(shapes)
         kept = [i for i in range(len(worlds)) if i not in broken]
         drift, measured, responses = fit_worlds([shapes[i] for i in kept])
-        modelled = np.einsum("thc,t->h", responses, np.array([drift.heading, drift.scale, drift.position]) ** 2)
+        modelled = modelled_squares(responses, drift)
         measured = measured.sum(axis=1)  # along + across: the shape's mean square
         for h, horizon in enumerate(HORIZONS):
             fit_rows.append({"drive": drive, "horizon_s": horizon, "measured_shape_rms_m": np.sqrt(measured[h]),

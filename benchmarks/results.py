@@ -207,9 +207,9 @@ def readme_table(reference: Path = REFERENCE) -> str:
 def readme_limits(reference: Path = REFERENCE) -> str:
     """The README's limits table: per drive, the SfM drift model fitted to the SfM-alone runs (random
     walks per metre driven of its heading and log-scale, a white position error per metre; the worlds
-    whose SfM broke, left out of the fit), its fit
-    (shape RMS after a horizontal similarity, measured / modelled), its tails (the share of the squared
-    shape error in the worst 5 % of 10 s windows, measured / modelled) and the two limits."""
+    whose SfM broke, left out of the fit), its fit (shape RMS after a horizontal similarity, measured /
+    modelled), its tails (the share of the squared shape error in the worst 5 % of 10 s windows,
+    measured / modelled) and the two limits."""
     limit = pd.read_csv(reference / LIMIT / "limit.csv", dtype={"broken_worlds": str})
     fit = {s: [f"{m:.2f} / {d:.2f}" if np.isfinite(m) else "" for m, d in
                zip(limit[f"shape_rms_{s}s_measured"], limit[f"shape_rms_{s}s_modelled"])] for s in (10, 30, 60, 120)}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from benchmarks.gps_model import GPSModel
-from benchmarks.limit import (BROKEN, HORIZONS, Path2D, WorldShape, broken_worlds, fit_drift, fit_worlds, gps_draws, integrate, run_filter,
+from benchmarks.limit import (BROKEN, Path2D, WorldShape, broken_worlds, fit_drift, fit_worlds, gps_draws, integrate, run_filter,
                               sfm_motion, shape_squares, unit_responses, window_squares, worst_share)
 from fusion.sequence.drift_filter import GPSNoise, SfMDrift
 
@@ -105,8 +105,7 @@ def test_a_world_whose_sfm_broke_is_told_from_the_models_spread():
     responses = unit_responses(path, rng, 4)
 
     def shape(turns, steps):
-        fitted = [shape_squares(path.t, integrate(path, turns, steps), truth, h) for h in HORIZONS]
-        return WorldShape(np.array([sq for sq, _ in fitted]), np.array([n for _, n in fitted], float), responses)
+        return WorldShape.measure(path.t, integrate(path, turns, steps)[0], truth, responses)
 
     for _ in range(5):
         motions = [sfm_motion(path, drift, rng, 1) for _ in range(10)]
