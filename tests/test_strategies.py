@@ -182,3 +182,24 @@ def test_eba_solving_each_tried_alpha_equals_eq19(monkeypatch):
     assert [(r.kind, r.accepted) for r in each.trace] == [(r.kind, r.accepted) for r in together.trace]
     assert each.alpha == together.alpha and each.e_final == pytest.approx(together.e_final, rel=1e-9)
     np.testing.assert_allclose(problem.c(each.values), problem.c(together.values), atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["uba", "iba"])
+def test_axis_weights_hold_the_weighted_axis_closer(name):
+    """The GPS term c^T diag(1, 1, 100) c (``axis_weights``, the markov fusions' heights): the final
+    height offsets are a fraction of those of the paper's ||c||^2, the horizontal ones larger; e < e_t."""
+    from fusion.synthetic import make_window
+    from fusion.errors import InvalidProblemError
+
+    base = make_window(np.random.default_rng(3), k=20, matches=300, gps_keys=3).problem
+    offsets = {}
+    for weights in (None, (1.0, 1.0, 100.0)):
+        problem = FusionProblem._from_arrays(base.model, base._x_star, base.gps, e_star=base.e_star, axis_weights=weights)
+        result = make_strategy(name).refine(problem)
+        assert result.accepted and result.e_final < result.e_t
+        offsets[weights] = np.array([problem.model.position(result._state, k) - xyz for k, xyz in problem.gps.items()])
+    paper, weighted = offsets[None], offsets[(1.0, 1.0, 100.0)]
+    assert np.abs(weighted[:, 2]).sum() < 0.5 * np.abs(paper[:, 2]).sum()
+    assert np.linalg.norm(weighted[:, :2]) > np.linalg.norm(paper[:, :2])
+    with pytest.raises(InvalidProblemError, match="axis weights must be 3 positive numbers"):
+        FusionProblem._from_arrays(base.model, base._x_star, base.gps, axis_weights=(1.0, 0.0, 1.0))

@@ -43,6 +43,13 @@ REACQUIRE = (10.0, 0.2, 0.3)
 
 P, THETA, SCALE, B = slice(0, 2), 2, 3, slice(4, 6)
 
+# With --gps-bias markov, the fusions' height targets (the GPS's altitude, as the paper takes it: a 2D
+# receiver's fixes at altitude 0, Sec. 5.2) weigh this many times their horizontal ones (the filter's): the
+# filter has no height, and the map's pitch drift is held by the heights alone. With equal weights the 40
+# horizontal targets spent the window's image budget and the height ran away, 65 m on a suburban world
+# (x4 did not hold it; docs/facts.md).
+HEIGHT_WEIGHT = 100.0
+
 
 @dataclass(frozen=True)
 class GPSNoise:

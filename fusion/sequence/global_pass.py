@@ -21,6 +21,7 @@ from ..errors import FusionError
 from ..solver.problem import FusionProblem
 from ..solver.strategies import Strategy
 from .config import PipelineConfig
+from .drift_filter import HEIGHT_WEIGHT
 from .sfm import IncrementalSfM
 
 log = logging.getLogger(__name__)
@@ -68,7 +69,8 @@ class GlobalPass:
             return None
         strategy = self.strategy
         try:
-            problem = FusionProblem._from_arrays(window.model, window.state, fixes)
+            weights = None if targets is None else (1.0, 1.0, HEIGHT_WEIGHT)
+            problem = FusionProblem._from_arrays(window.model, window.state, fixes, axis_weights=weights)
             if self.statistical:
                 strategy = replace(strategy, e_t_ratio=problem.statistical_bound())
             result = strategy.refine(problem)

@@ -29,7 +29,7 @@ from .config import PipelineConfig
 from .estimator import Keyframe, KeyframeReport, KeyframeStatus
 from .gate import Divergence, GPSGate
 from .global_pass import GlobalPass
-from .drift_filter import GPSNoise, MotionAndGPS, SfMDrift
+from .drift_filter import HEIGHT_WEIGHT, GPSNoise, MotionAndGPS, SfMDrift
 from .registration import Registration
 from .sfm import IncrementalSfM, MapWindow, SfMFailure, SfMMap
 
@@ -291,13 +291,15 @@ class FusionPipeline(FrontEnd):
         error grew to 11 m on the quick drive). With the GPS bias filter (``gps_bias="markov"``), x1 is
         every free keyframe the filter saw, each at its position smoothed by the filter given the fixes
         so far (a fixed-lag smoother over the window: a keyframe's last window, k - 1 keyframes later,
-        sets its final position), its height the GPS's."""
+        sets its final position), its height the GPS's, weighted ``HEIGHT_WEIGHT`` times its horizontal
+        position."""
         if self.bias is not None:
             targets = self.bias.smoothed([int(i) for i in window.free if int(i) not in self.gated])
             view = self.sfm.map
             fixes = {int(X(i)): np.r_[xy, self.gps[i][2] if self.gps[i] is not None else view.t[i, 2]]
                      for i, xy in targets.items()}
-            return FusionProblem._from_arrays(window.model, x_star, fixes, e_star=e_star)
+            return FusionProblem._from_arrays(window.model, x_star, fixes, e_star=e_star,
+                                              axis_weights=(1.0, 1.0, HEIGHT_WEIGHT))
         if self.config.gps_keyframes == "window":
             fixes = [(window.row(int(i)), self.gps[i]) for i in window.free
                      if self.gps[i] is not None and i not in self.gated and i >= self.registration.segment[0]]

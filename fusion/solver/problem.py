@@ -13,6 +13,7 @@ from typing import Mapping
 
 import gtsam
 import numpy as np
+import scipy.sparse as sp
 from scipy.stats import chi2
 
 from factors.projection import ProjectionFactors
@@ -131,13 +132,21 @@ class FusionProblem:
     @classmethod
     def _from_arrays(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
                      lever_arm: np.ndarray | None = None, gps_error: GaussMarkovGPS | None = None,
-                     gps_times: Mapping[int, float] | None = None, e_star: float | None = None) -> "FusionProblem":
+                     gps_times: Mapping[int, float] | None = None, e_star: float | None = None,
+                     axis_weights: np.ndarray | None = None) -> "FusionProblem":
         """The same problem over arrays: a ``ProjectionModel`` (which holds the fixed keys) and x* as
         a ``ProjectionState``; no GTSAM object is built (``graph`` and ``x_star`` on demand). How the
         sequence pipeline builds one problem per keyframe (package-internal); ``e_star``: e(x*), if
-        the caller has it (the local BA that gave x* does)."""
-        return cls(None, None, gps, lever_arm=lever_arm, gps_error=gps_error, gps_times=gps_times,
-                   _arrays=(model, x_star, e_star))
+        the caller has it (the local BA that gave x* does). ``axis_weights`` (3,): the GPS term is
+        c^T Q c with Q = diag(axis_weights) at every GPS key (east, north, up)."""
+        problem = cls(None, None, gps, lever_arm=lever_arm, gps_error=gps_error, gps_times=gps_times,
+                      _arrays=(model, x_star, e_star))
+        if axis_weights is not None:
+            weights = np.asarray(axis_weights, float)
+            if gps_error is not None or weights.shape != (3,) or not np.all(np.isfinite(weights) & (weights > 0)):
+                raise InvalidProblemError(f"axis weights must be 3 positive numbers, without a GPS error model: {axis_weights!r}")
+            problem.gps_precision = sp.diags(np.tile(weights, len(problem.gps)), format="csr")
+        return problem
 
     def with_gps(self, gps: Mapping[int, np.ndarray], lever_arm: np.ndarray | None = None,
                  gps_error: GaussMarkovGPS | None = None, gps_times: Mapping[int, float] | None = None) -> "FusionProblem":
