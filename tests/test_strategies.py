@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from factors import gps_factor
-from fusion import EBA, IBA, UBA, FusionError, FusionProblem, make_strategy
+from fusion import EBA, IBA, UBA, FusionError, FusionProblem, InvalidProblemError, make_strategy
 from fusion.solver.models import GraphModel, ProjectionModel
 from fusion.solver.strategies import STRATEGIES
 
@@ -189,7 +189,6 @@ def test_axis_weights_hold_the_weighted_axis_closer(name):
     """The GPS term c^T diag(1, 1, 100) c (``axis_weights``, the markov fusions' heights): the final
     height offsets are a fraction of those of the paper's ||c||^2, the horizontal ones larger; e < e_t."""
     from fusion.synthetic import make_window
-    from fusion.errors import InvalidProblemError
 
     base = make_window(np.random.default_rng(3), k=20, matches=300, gps_keys=3).problem
     offsets = {}

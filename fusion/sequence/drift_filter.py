@@ -49,6 +49,7 @@ P, THETA, SCALE, B = slice(0, 2), 2, 3, slice(4, 6)
 # horizontal targets spent the window's image budget and the height ran away, 65 m on a suburban world
 # (x4 did not hold it; docs/facts.md).
 HEIGHT_WEIGHT = 100.0
+TARGET_AXIS_WEIGHTS = (1.0, 1.0, HEIGHT_WEIGHT)  # east, north, up: the GPS term's diag(Q) at each target
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from ..errors import FusionError
 from ..solver.problem import FusionProblem
 from ..solver.strategies import Strategy
 from .config import PipelineConfig
-from .drift_filter import HEIGHT_WEIGHT
+from .drift_filter import TARGET_AXIS_WEIGHTS
 from .sfm import IncrementalSfM
 
 log = logging.getLogger(__name__)
@@ -69,7 +69,7 @@ class GlobalPass:
             return None
         strategy = self.strategy
         try:
-            weights = None if targets is None else (1.0, 1.0, HEIGHT_WEIGHT)
+            weights = None if targets is None else TARGET_AXIS_WEIGHTS
             problem = FusionProblem._from_arrays(window.model, window.state, fixes, axis_weights=weights)
             if self.statistical:
                 strategy = replace(strategy, e_t_ratio=problem.statistical_bound())

@@ -29,7 +29,7 @@ from .config import PipelineConfig
 from .estimator import Keyframe, KeyframeReport, KeyframeStatus
 from .gate import Divergence, GPSGate
 from .global_pass import GlobalPass
-from .drift_filter import HEIGHT_WEIGHT, GPSNoise, MotionAndGPS, SfMDrift
+from .drift_filter import TARGET_AXIS_WEIGHTS, GPSNoise, MotionAndGPS, SfMDrift
 from .registration import Registration
 from .sfm import IncrementalSfM, MapWindow, SfMFailure, SfMMap
 
@@ -299,7 +299,7 @@ class FusionPipeline(FrontEnd):
             fixes = {int(X(i)): np.r_[xy, self.gps[i][2] if self.gps[i] is not None else view.t[i, 2]]
                      for i, xy in targets.items()}
             return FusionProblem._from_arrays(window.model, x_star, fixes, e_star=e_star,
-                                              axis_weights=(1.0, 1.0, HEIGHT_WEIGHT))
+                                              axis_weights=TARGET_AXIS_WEIGHTS)
         if self.config.gps_keyframes == "window":
             fixes = [(window.row(int(i)), self.gps[i]) for i in window.free
                      if self.gps[i] is not None and i not in self.gated and i >= self.registration.segment[0]]

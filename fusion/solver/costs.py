@@ -85,7 +85,9 @@ class SquaredGPSDistance:
         """2 w (Q - diag(Q)) over x1, or None if the term is diagonal."""
         if self.precision is None:
             return None
-        return (2.0 * self.weight * (self.precision - sp.diags(self.precision.diagonal()))).tocsr()
+        off = (2.0 * self.weight * (self.precision - sp.diags(self.precision.diagonal()))).tocsr()
+        off.eliminate_zeros()
+        return off if off.nnz else None  # a diagonal Q (``axis_weights``) adds nothing to H's pattern
 
 
 @dataclass(frozen=True)

@@ -133,7 +133,7 @@ class FusionProblem:
     def _from_arrays(cls, model: ProjectionModel, x_star: ProjectionState, gps: Mapping[int, np.ndarray],
                      lever_arm: np.ndarray | None = None, gps_error: GaussMarkovGPS | None = None,
                      gps_times: Mapping[int, float] | None = None, e_star: float | None = None,
-                     axis_weights: np.ndarray | None = None) -> "FusionProblem":
+                     axis_weights: tuple[float, float, float] | None = None) -> "FusionProblem":
         """The same problem over arrays: a ``ProjectionModel`` (which holds the fixed keys) and x* as
         a ``ProjectionState``; no GTSAM object is built (``graph`` and ``x_star`` on demand). How the
         sequence pipeline builds one problem per keyframe (package-internal); ``e_star``: e(x*), if
