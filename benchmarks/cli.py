@@ -5,6 +5,7 @@ summary of what was written where."""
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -120,6 +121,11 @@ def cmd_run(args) -> None:
     with _progress("keyframes", scenario.measurements.n_keyframes) as progress:
         summary, result = run(spec, scenario, args.out, progress)
     print(format_run_summary(summary, args.out))
+    if result.online is not None:
+        online = json.loads((args.out / "online" / "summary.json").read_text())
+        error = online["location_error_gt_m"]["mean"]
+        print(f"  the estimate before the final pass ({online['run']}) in {args.out / 'online'}/ (the same files)"
+              + ("" if error is None else f": location error vs ground truth mean {error:.2f} m"))
     if args.images is not None:
         from fusion.sequence.inputs import write_latlon
 

@@ -13,7 +13,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -84,9 +84,11 @@ def dask_client(address: str):
                          f"`dask worker {address}`") from None
 
 
-def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
-    """A worker: one run, in its own process or on a Dask worker; returns its summary. A method that
-    raises makes its run a counted failure with the message (``write_failure``), and the others go on."""
+def run_one(spec_dict: dict, scenario_dir: str, out_dir: str, online_dir: str | None = None) -> dict[str, dict]:
+    """A worker: one run, in its own process or on a Dask worker; returns its summary by its output
+    directory, and that of its estimate before the final pass (the run of ``spec.online()``) if it
+    writes it to ``online_dir``. A method that raises makes its run a counted failure with the message
+    (``write_failure``), and the others go on; the online run then runs on its own."""
     from fusion.sequence.scenario import read_scenario
 
     from .program import single_threaded_blas
@@ -95,15 +97,22 @@ def run_one(spec_dict: dict, scenario_dir: str, out_dir: str) -> dict:
     spec = RunSpec.from_dict(spec_dict)
     code = method(spec.method).fingerprint()
     summary = RunJob(spec, Path(scenario_dir), Path(out_dir)).summary()
-    if state(summary, code) == "current":  # a task Dask re-runs because its worker died before reporting it
-        return summary
+    online = None if online_dir is None else RunJob(spec.online(), Path(scenario_dir), Path(online_dir))
+    if state(summary, code) == "current" and (online is None or state(online.summary(), code) == "current"):
+        # a task Dask re-runs because its worker died before reporting it
+        return {out_dir: summary, **({} if online is None else {online_dir: online.summary()})}
     single_threaded_blas()
     scenario = read_scenario(scenario_dir)
     try:
-        summary, _ = run(spec, scenario, Path(out_dir), maps=False, code=code)
+        summary, _ = run(spec, scenario, Path(out_dir), maps=False, code=code, online_out=online_dir)
     except Exception as exc:  # a method's failure, not the study's: recorded, counted
         summary = write_failure(spec, scenario, exc, Path(out_dir), code)
-    return summary
+    summaries = {out_dir: summary}
+    if online is not None:
+        if state(online.summary(), code) != "current":  # the run raised, or it had no final pass to run
+            summaries.update(run_one(online.spec.to_dict(), scenario_dir, online_dir))
+        summaries[online_dir] = online.summary()
+    return summaries
 
 
 # The order runs start in: the longest first (longest-processing-time scheduling), so that the last
@@ -120,11 +129,13 @@ def longest_first(runs: Sequence["RunJob"]) -> list["RunJob"]:
 
 @dataclass(frozen=True)
 class RunJob:
-    """A run of ``spec`` on the scenario in ``scenario_dir``, written to ``out_dir``."""
+    """A run of ``spec`` on the scenario in ``scenario_dir``, written to ``out_dir``; with ``online``,
+    a run with a final pass that writes its estimate before that pass as that run (``RunSpec.online``)."""
 
     spec: RunSpec
     scenario_dir: Path
     out_dir: Path
+    online: "RunJob | None" = None
 
     @property
     def summary_path(self) -> Path:
@@ -135,7 +146,8 @@ class RunJob:
         return json.loads(self.summary_path.read_text()) if self.summary_path.exists() else None
 
     def task(self, label: str) -> Task:
-        return Task(run_one, (self.spec.to_dict(), str(self.scenario_dir), str(self.out_dir)), label)
+        online = None if self.online is None else str(self.online.out_dir)
+        return Task(run_one, (self.spec.to_dict(), str(self.scenario_dir), str(self.out_dir), online), label)
 
 
 def state(summary: dict | None, code: str) -> str:
@@ -154,7 +166,7 @@ def _pending(runs: Sequence[RunJob], report: Callable[[str], None]) -> tuple[lis
     codes = {name: method(name).fingerprint() for name in {r.spec.method for r in runs}}
     summaries = [r.summary() for r in runs]
     states = [state(summary, codes[r.spec.method]) for r, summary in zip(runs, summaries)]
-    todo = longest_first([r for r, s in zip(runs, states) if s in ("missing", "stale")])
+    todo = _with_online([r for r, s in zip(runs, states) if s in ("missing", "stale")])
     done = {r.out_dir: summary for r, summary, s in zip(runs, summaries, states) if s in ("current", "unrecorded")}
     stale, unrecorded = states.count("stale"), states.count("unrecorded")
     if done or stale:
@@ -163,6 +175,30 @@ def _pending(runs: Sequence[RunJob], report: Callable[[str], None]) -> tuple[lis
     if unrecorded:
         report(f"{unrecorded} complete run(s) do not record the code that made them: kept (delete one to run it again)")
     return todo, done
+
+
+def _with_online(todo: list[RunJob]) -> list[RunJob]:
+    """``todo`` in the order to start them, a run with a final pass doing as well the run without it
+    on the same world when that one is to do too (its estimate before the pass is that run's:
+    ``RunSpec.online``): a study's online and offline variants cost one run."""
+    by_spec = {(r.scenario_dir, r.spec): r for r in todo}
+    online_of: dict[Path, RunJob] = {}  # an offline run's directory: the online run it does
+    for r in todo:
+        twin = by_spec.get((r.scenario_dir, r.spec.online())) if r.spec.config.final != "none" else None
+        if twin is not None and twin not in online_of.values():
+            online_of[r.out_dir] = twin
+    taken = {twin.out_dir for twin in online_of.values()}
+    return longest_first([replace(r, online=online_of.get(r.out_dir)) for r in todo if r.out_dir not in taken])
+
+
+def _record(done: dict[Path, dict], summaries: dict[str, dict]) -> int:
+    """Adds a task's summaries (``run_one``) to ``done``; returns how many runs are done."""
+    done.update({Path(directory): summary for directory, summary in summaries.items()})
+    return len(done)
+
+
+def _done(run: RunJob, name: str) -> str:
+    return f"{name} done" + ("" if run.online is None else f" (and {run.online.spec.name}, its estimate before the final pass)")
 
 
 def run_jobs(runs: Sequence[RunJob], jobs: int, dask_scheduler: str | None,
@@ -175,9 +211,8 @@ def run_jobs(runs: Sequence[RunJob], jobs: int, dask_scheduler: str | None,
     by_label = {label(r): r for r in todo}
     t0 = time.perf_counter()
 
-    def finished(name: str, summary: dict) -> None:
-        done[by_label[name].out_dir] = summary
-        report(f"[{len(done)}/{len(runs)}] {name} done ({time.perf_counter() - t0:.0f} s)")
+    def finished(name: str, summaries: dict[str, dict]) -> None:
+        report(f"[{_record(done, summaries)}/{len(runs)}] {_done(by_label[name], name)} ({time.perf_counter() - t0:.0f} s)")
         if progress is not None:
             progress(len(done))
 
@@ -204,8 +239,7 @@ def run_after(prerequisites: Sequence[Task], runs: Sequence[RunJob], needs: Call
         if name in labels:
             report(f"{name} ready ({time.perf_counter() - t0:.0f} s)")
             return [r.task(label(r)) for r in waiting.pop(name, [])]
-        done[by_label[name].out_dir] = result
-        report(f"[{len(done)}/{len(runs)}] {name} done ({time.perf_counter() - t0:.0f} s)")
+        report(f"[{_record(done, result)}/{len(runs)}] {_done(by_label[name], name)} ({time.perf_counter() - t0:.0f} s)")
         if progress is not None:
             progress(len(done))
         return []

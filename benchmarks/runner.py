@@ -14,6 +14,8 @@
                          for the image error of the final poses and points (methods with points)
     OUT/trajectory.geojson, OUT/trajectory.gpx   the track on a map (WGS 84): the fused track with each
                          keyframe's status and sigma_h_m, the GPS fixes, the ground truth where known
+    OUT/online/          a method with a final pass (``final="global"``): the same files for its
+                         estimate before that pass, which is the run without it (``RunSpec.online``)
 
 Every file is written to a temporary name and renamed: an interrupted run leaves no half file, and a
 run is complete when its summary.json exists; it is current while its ``code`` is the code's now
@@ -72,6 +74,10 @@ class RunSpec:
         config = PipelineConfig.from_tokens(tokens, ROLES if roles is None else roles, f"method {label!r}", **options)
         return cls(name, config)
 
+    def online(self) -> "RunSpec":
+        """The run whose result is this run's before its final pass (``PipelineConfig.online``)."""
+        return RunSpec(self.method, self.config.online())
+
     @property
     def k(self) -> int:
         return self.config.k
@@ -119,17 +125,22 @@ def location_stats(err: np.ndarray) -> dict:
 
 
 def run(spec: RunSpec, scenario: Scenario, out: Path, progress: Callable[[int], None] | None = None,
-        maps: bool = True, code: str | None = None) -> tuple[dict, SequenceResult]:
+        maps: bool = True, code: str | None = None, online_out: Path | None = None) -> tuple[dict, SequenceResult]:
     """Run ``spec`` on ``scenario`` and write OUT/{trajectory.tum, trajectory.kitti, keyframes.csv,
     summary.json} (and with ``maps`` trajectory.geojson, trajectory.gpx); returns the summary and the
-    result. A signal stops it between two keyframes (nothing written). ``code``: the fingerprint of
-    the method's code, taken before it runs (an edit made meanwhile is not what ran); by default
-    taken here."""
+    result. A method with a final pass writes its estimate before that pass to ``online_out``
+    (default OUT/online) as the run of ``spec.online()``, which it is. A signal stops it between two
+    keyframes (nothing written). ``code``: the fingerprint of the method's code, taken before it runs
+    (an edit made meanwhile is not what ran); by default taken here."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     code = method(spec.method).fingerprint() if code is None else code
     with program.during_run():
         result = run_sequence(make_estimator(spec, scenario), scenario, progress, program.stop_requested)
+    if result.online is not None:
+        online_out = out / "online" if online_out is None else Path(online_out)
+        online_out.mkdir(parents=True, exist_ok=True)
+        write_run(spec.online(), scenario, result.online, online_out, code, maps)
     return write_run(spec, scenario, result, out, code, maps), result
 
 

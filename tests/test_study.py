@@ -314,3 +314,58 @@ def test_the_sigma_sweep_runs_only_on_the_chosen_drives():
     assert {w.drive for w, _ in sweep_specs(full)} == set(full.sweep_drives)
     paper = replace(load_study_config(None, False, None, ["paper"], None, None), sigma_sweep=(0.5, 2.0))
     assert sweep_specs(paper) == []
+
+
+def test_a_run_with_a_final_pass_does_its_online_run_when_both_are_to_do(tmp_path):
+    """The study's online and offline variants cost one run: a run with a final pass takes over the
+    run without it on the same world (only that one, once), and the others stay as they were."""
+    from benchmarks.parallel import RunJob, _with_online
+    from benchmarks.runner import RunSpec
+
+    labels = ["iba", "iba+global", "iba+markov", "iba+markov+global+statistical", "iba+markov+global",
+              "uba+markov+global+statistical"]
+    runs = [RunJob(RunSpec.from_label(label), world, tmp_path / world.name / label)
+            for world in (tmp_path / "w1", tmp_path / "w2") for label in labels]
+    jobs = _with_online(runs[:-1])  # w2's last run not to do
+    doing = {(j.scenario_dir.name, j.spec.label): None if j.online is None else j.online.spec.label for j in jobs}
+    for world in ("w1", "w2"):
+        assert doing[(world, "iba+global")] == "iba"
+        assert doing[(world, "iba+global+markov+statistical")] == "iba+markov"  # (labels in field order)
+        assert doing[(world, "iba+global+markov")] is None  # its online run is taken
+        assert (world, "iba") not in doing and (world, "iba+markov") not in doing
+    assert doing[("w1", "uba+global+markov+statistical")] is None  # no uba+markov to do
+    assert len(jobs) == 2 * len(labels) - 1 - 4
+
+
+@pytest.mark.slow
+def test_the_online_run_a_final_pass_writes_is_that_run(tiny_study, tmp_path):
+    """A study of a method with and without its final pass runs once per world; the run without it
+    is bitwise the one made on its own (trajectory and positions' errors), and resuming redoes nothing."""
+    import shutil
+    from dataclasses import replace
+
+    from benchmarks.parallel import run_one
+    from benchmarks.runner import RunSpec
+
+    config, out, _, _ = tiny_study
+    both = tmp_path / "both"
+    shutil.copytree(out / "worlds", both / "worlds")
+    lines = []
+    study(both, replace(config, methods=("iba", "iba+global"), k=(20,), seeds=1), jobs=1, dask_scheduler=None,
+          report=lines.append)
+    assert any("iba_k20_global done (and iba_k20, its estimate before the final pass)" in line for line in lines)
+    assert not any("/iba_k20 done" in line for line in lines)
+    alone = tmp_path / "alone"
+    world = both / "worlds" / "tiny-s1"
+    run_one(RunSpec.from_label("iba", k=20).to_dict(), str(world), str(alone))
+    paired = both / "runs" / "tiny-s1" / "iba_k20"
+    assert (paired / "trajectory.tum").read_bytes() == (alone / "trajectory.tum").read_bytes()
+    one, other = (json.loads((d / "summary.json").read_text()) for d in (paired, alone))
+    assert one["location_error_gt_m"] == other["location_error_gt_m"] and one["spec"] == other["spec"]
+    assert one["code"] == other["code"]
+    final = json.loads((both / "runs" / "tiny-s1" / "iba_k20_global" / "summary.json").read_text())
+    assert final["location_error_gt_m"] != one["location_error_gt_m"]
+    lines = []
+    study(both, replace(config, methods=("iba", "iba+global"), k=(20,), seeds=1), jobs=1, dask_scheduler=None,
+          report=lines.append)
+    assert any("0 to go" in line for line in lines)

@@ -161,13 +161,13 @@ class PipelineConfig:
         values = self.options()
         values.update({f.name: f.default for f, opt in _OPTIONS
                        if opt.roles is not None and not opt.roles & set(roles)})
-        changed = True
-        while changed:  # then the options whose requirement is no longer met
-            changed = False
-            for f, opt in _OPTIONS:
-                if opt.requires is not None and values[f.name] != f.default and values[opt.requires[0]] != opt.requires[1]:
-                    values[f.name], changed = f.default, True
-        return replace(self, **values)
+        return replace(self, **_requirements_met(values))
+
+    def online(self) -> "PipelineConfig":
+        """These options without the final pass (``final="none"``, and the options of that pass at
+        their defaults): the run whose estimate is this run's before its final pass
+        (``SequenceResult.online``)."""
+        return replace(self, **_requirements_met({**self.options(), "final": "none"}))
 
     # --- names and labels -------------------------------------------------------------------------
     def name_tokens(self) -> list[str]:
@@ -204,6 +204,18 @@ class PipelineConfig:
     def options(self) -> dict[str, Any]:
         """The options' values by field name (a run's provenance: summary.json, runs.csv)."""
         return {f.name: getattr(self, f.name) for f, _ in _OPTIONS}
+
+
+def _requirements_met(values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` with each option whose requirement (``requires``) is not met set back to its default."""
+    values = dict(values)
+    changed = True
+    while changed:  # (an option set back may be another's requirement)
+        changed = False
+        for f, opt in _OPTIONS:
+            if opt.requires is not None and values[f.name] != f.default and values[opt.requires[0]] != opt.requires[1]:
+                values[f.name], changed = f.default, True
+    return values
 
 
 def option_fields() -> list[tuple[Any, Option]]:

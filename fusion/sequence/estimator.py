@@ -73,8 +73,10 @@ class Estimator(Protocol):
     Required: ``name``, ``add_keyframe`` and ``positions``. Optional, each read only if present
     (``run_sequence``): ``rotations()`` ((n, 3, 3) camera-to-world, or None), ``registrations``
     (the map's registrations in the GPS frame, for summary.json), ``finish()`` (called once after
-    the last keyframe: a final pass), ``final_map()`` (an ``SfMMap`` for the image-side figures),
-    ``update_seconds`` (a smoother's time per update) and ``final_pass`` (what a final pass did)."""
+    the last keyframe: a final pass), ``has_final_pass`` (True: ``finish()`` changes the estimate,
+    and the one before it is kept as well), ``final_map()`` (an ``SfMMap`` for the image-side
+    figures), ``update_seconds`` (a smoother's time per update) and ``final_pass`` (what a final pass
+    did)."""
 
     name: str
 

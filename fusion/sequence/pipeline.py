@@ -191,6 +191,12 @@ class FusionPipeline(FrontEnd):
             self.bias.add_keyframe(keyframe, self.bias.front.add_keyframe(keyframe))
         return super().add_keyframe(keyframe)
 
+    @property
+    def has_final_pass(self) -> bool:
+        """Whether ``finish`` runs a final pass (``final="global"``): ``run_sequence`` then keeps the
+        estimate before it too (``SequenceResult.online``)."""
+        return self.config.final == "global" and self.strategy is not None
+
     def finish(self) -> None:
         """After the last keyframe: the "global" pass if asked (``final="global"``); with the GPS bias
         filter, its targets are the smoothed positions."""

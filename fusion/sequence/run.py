@@ -97,6 +97,7 @@ class SequenceResult:
     wall_s: float
     map: SfMMap | None = None  # the final map (poses, points, inlier observations), None without points
     extra: dict = field(default_factory=dict)  # method-specific figures (e.g. a smoother's update times)
+    online: "SequenceResult | None" = None  # a method with a final pass: its estimate before that pass
 
     def table(self) -> pd.DataFrame:
         """One row per keyframe: t, position, status, RMS reprojection error, alpha, time per stage."""
@@ -166,14 +167,26 @@ def _run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[
             progress(kf.index + 1)
         if should_stop is not None and should_stop():
             raise KeyboardInterrupt
+    online = None
+    if getattr(estimator, "has_final_pass", False):  # the estimate before the final pass is kept too
+        online = _result(estimator, scenario, gps, reports, time.perf_counter() - t0)
     finish = getattr(estimator, "finish", None)
     if finish is not None:
         finish()
-    wall = time.perf_counter() - t0
     registrations = list(getattr(estimator, "registrations", []))
     if estimator.name != "gps" and not registrations:
         log.warning("%s: the GPS never got far enough from its first fix: the map was never registered in "
                     "the GPS frame, nothing was fused and the positions are in the SfM's own frame", estimator.name)
+    result = _result(estimator, scenario, gps, reports, time.perf_counter() - t0)
+    if getattr(estimator, "final_pass", None) is not None:  # what a final pass did (optional)
+        result.extra["final_pass"] = estimator.final_pass
+        result.online = online
+    return result
+
+
+def _result(estimator: Estimator, scenario: Scenario, gps: GPSAtKeyframes, reports: list[KeyframeReport],
+            wall: float) -> SequenceResult:
+    """The estimator's result as it stands."""
     positions = estimator.positions()
     if not np.all(np.isfinite(positions)):  # never returned: a bug, reported as such
         bad = np.flatnonzero(~np.isfinite(positions).all(1))[:5]
@@ -185,8 +198,6 @@ def _run_sequence(estimator: Estimator, scenario: Scenario, progress: Callable[[
     extra = {}
     if hasattr(estimator, "update_seconds"):  # a smoother's time per update (optional)
         extra["update_seconds"] = list(estimator.update_seconds)
-    if getattr(estimator, "final_pass", None) is not None:  # what a final pass did (optional)
-        extra["final_pass"] = estimator.final_pass
     final_map = getattr(estimator, "final_map", lambda: None)()
-    return SequenceResult(estimator.name, Trajectory(times, positions, body), rotations, gps, reports,
-                          registrations, wall, final_map, extra)
+    return SequenceResult(estimator.name, Trajectory(times, positions, body), rotations, gps, list(reports),
+                          list(getattr(estimator, "registrations", [])), wall, final_map, extra)
