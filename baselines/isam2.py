@@ -18,7 +18,8 @@ prior. The current estimate of the recent keyframes and points is written back t
 that tracking continues in the GPS-corrected frame. If an update still fails, the smoother is
 rebuilt without that keyframe's new points and without the point the exception names (logged;
 status "recovered"): iSAM2 from all earlier factors, the window from its keyframes at the front
-end's values.
+end's values. If that fails near a variable that is not a point (a pose, a bias), the smoother starts
+again from the keyframe, its pose held where it stands (status "map-reset", a failure in a study).
 
 GPS (``baseline_gps``): ``white``, one ``GPSFactor`` per keyframe at the GPS interpolated to its
 time, sigma the GPS model's stationary error, as a user who takes the receiver's error for white
@@ -264,9 +265,27 @@ class _Smoother:
         return {int(p): (list(zip(frame[a:b].tolist(), uv[a:b])), float(angle[n]))
                 for n, (p, a, b) in enumerate(zip(wanted, lo, hi))}
 
-    def _write_back(self, j: int, estimate_pose, estimate_point, exists) -> None:
-        """The smoother's estimate of the recent keyframes and their points into the front end's map."""
+    def _carry_young_points(self, first: int, j: int, R_old: np.ndarray, t_old: np.ndarray,
+                            estimated: set[int]) -> None:
+        """The front end's points not in the smoother's estimate yet (fewer than three views, a small
+        angle) that keyframes ``first``..j see move with keyframe j, whose pose (R_old, t_old) the
+        smoother just changed: the front end poses the next keyframe from its points, and a correction
+        of the poses that left these behind left it points in two frames (quick drive, seed 3, markov:
+        a 3 m correction at keyframe 14, the map lost at 17)."""
         sfm = self.sfm
+        view = sfm.map
+        seen = np.unique(np.concatenate([sfm.views(k, inliers=False).point for k in range(first, j + 1)]))
+        young = np.array([p for p in seen.tolist() if view.alive[p] and p not in estimated], np.int64)
+        if not len(young):
+            return
+        R_new, t_new = view.R[j], view.t[j]
+        sfm.set_points(young, (view.points[young] - t_old) @ R_old @ R_new.T + t_new)
+
+    def _write_back(self, j: int, estimate_pose, estimate_point, exists) -> None:
+        """The smoother's estimate of the recent keyframes and their points into the front end's map
+        (the points it does not estimate moved with keyframe j)."""
+        sfm = self.sfm
+        R_old, t_old = sfm.map.R[j].copy(), sfm.map.t[j].copy()
         for k in range(max(0, j - sfm.config.N), j + 1):
             if exists(X(k)):
                 pose = estimate_pose(X(k))
@@ -275,6 +294,7 @@ class _Smoother:
         for p in np.unique(recent).tolist():
             if p in self.in_graph_points and exists(L(p)):
                 sfm.set_points(np.array([p]), estimate_point(L(p))[None])
+        self._carry_young_points(max(0, j - sfm.config.N), j, R_old, t_old, self.in_graph_points)
 
     # --- what each smoother does ------------------------------------------------------------------
     def _first_keyframe(self, j: int) -> int:
@@ -432,9 +452,10 @@ class FixedLagEstimator(_Smoother):
         self.last_seen: dict[int, int] = {}  # point -> the newest keyframe observing it
         self.estimated: set[int] = set()  # every point the window has estimated (marginalised ones too)
         self.variables: list[tuple[int, int]] = []  # (poses, points) in the smoother after each update
+        self.origin = 0  # no keyframe before it enters the window: 0, or where the window restarted
 
     def _first_keyframe(self, j: int) -> int:
-        return max(0, j - int(self.lag))
+        return max(self.origin, j - int(self.lag))
 
     def _observable(self, p: int) -> bool:
         """A point already in the graph can take new factors while it is still in the window."""
@@ -478,9 +499,23 @@ class FixedLagEstimator(_Smoother):
             stamps[L(p)] = float(j)
             self.last_seen[p] = j
         status = KeyframeStatus.FUSED if keyframe.gps is not None else KeyframeStatus.NO_GPS
-        if not self._commit(j, graph, values, stamps):
-            status = KeyframeStatus.RECOVERED
+        try:
+            if not self._commit(j, graph, values, stamps):
+                status = KeyframeStatus.RECOVERED
+        except MethodError as exc:
+            log.warning("%s: the fixed-lag window restarts at keyframe %d", exc, j)
+            self._restart(j)
+            status = KeyframeStatus.MAP_RESET
         return status
+
+    def _restart(self, j: int) -> None:
+        """A new window from keyframe j on, its first pose held where it stands (the front end's,
+        written back by the smoother until then): after a rebuild failed near a variable that is not
+        a point (a pose, a bias), as ``ISAM2Estimator._restart``. Reported as a map reset, which the
+        study counts as a failure; the keyframes before j keep their estimates."""
+        self.origin = j
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, self.params)
+        self._commit(j, *self._window_factors(j, set()))
 
     def _commit(self, j: int, graph, values, stamps) -> bool:
         """One smoother update, then the window's estimate written back; on failure the window is
@@ -501,11 +536,14 @@ class FixedLagEstimator(_Smoother):
         keys = np.array(estimate.keys(), dtype=np.uint64) >> np.uint64(56)
         self.variables.append((int(np.sum(keys == ord("x"))), int(np.sum(keys == ord("l")))))  # (poses, points)
         sfm = self.sfm
+        R_old, t_old = sfm.map.R[j].copy(), sfm.map.t[j].copy()
         for k in range(self._first_keyframe(j), j + 1):  # the window; what leaves it keeps its last estimate
             if estimate.exists(X(k)):
                 pose = estimate.atPose3(X(k))
                 sfm.set_pose(k, pose.rotation().matrix(), pose.translation())
-        sfm.set_points(*_points_of(estimate))
+        index, xyz = _points_of(estimate)
+        sfm.set_points(index, xyz)
+        self._carry_young_points(max(self._first_keyframe(j), j - sfm.config.N), j, R_old, t_old, set(index.tolist()))
         self.update_seconds.append(time.perf_counter() - t0)
         return ok
 

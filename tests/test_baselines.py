@@ -158,3 +158,31 @@ def test_the_gauss_markov_factor_is_the_bias_step():
             v.update(key, values.atPoint2(key) + delta)
         numerical = (factor.unwhitenedError(moved[0]) - factor.unwhitenedError(moved[1])) / (2 * h)
         np.testing.assert_allclose(jacobian[:, column], numerical, atol=1e-8)
+
+
+def test_the_points_a_smoother_does_not_estimate_move_with_the_keyframe_it_corrected(perfect):
+    """After a write-back moved keyframe j, the front end's points outside the smoother's estimate
+    (too few views yet) keep their place in keyframe j's frame, so that the next keyframe is posed
+    from one map; the points the smoother estimates are left as it wrote them."""
+    from baselines.isam2 import FixedLagEstimator
+
+    estimator = FixedLagEstimator(perfect.calibration, 0.1, PipelineConfig(k=20))
+    for kf in keyframes(perfect, gps_at_keyframes(perfect)):
+        estimator.add_keyframe(kf)
+        if kf.index == 40:
+            break
+    sfm, j = estimator.sfm, 40
+    view = sfm.map
+    seen = np.unique(np.concatenate([sfm.views(k, inliers=False).point for k in range(j - 5, j + 1)]))
+    estimated = set(range(0, len(view.points), 2)) & set(seen.tolist())  # as if the smoother had these
+    young = np.array([p for p in seen.tolist() if view.alive[p] and p not in estimated])
+    kept = np.array(sorted(estimated))
+    assert len(young) > 20 and len(kept) > 20
+    R_old, t_old = view.R[j].copy(), view.t[j].copy()
+    in_camera = (view.points[young] - t_old) @ R_old
+    before_kept = view.points[kept].copy()
+    turn = _rz(0.05)
+    sfm.set_pose(j, turn @ R_old, t_old + np.array([3.0, -1.0, 0.2]))  # a smoother's correction of j
+    estimator._carry_young_points(j - 5, j, R_old, t_old, estimated)
+    np.testing.assert_allclose((view.points[young] - view.t[j]) @ view.R[j], in_camera, atol=1e-9)
+    np.testing.assert_array_equal(view.points[kept], before_kept)
