@@ -208,6 +208,26 @@ def test_observations_of_points_drawn_into_a_camera_become_outliers(drive):
     assert dropped <= len(plain.factors) - len(near.factors) <= dropped + 1
 
 
+def test_a_pnp_pose_whose_refinement_diverged_is_refused():
+    """Suburban world 4, keyframe 227 of the markov UBA's map (tests/data): two of 217 points at 2.4e6 m
+    after a local BA; AP3P RANSAC's pose, refined on its 152 inliers, went 1.3e5 m off with those
+    inliers at 200 px. That pose is refused; the iterative PnP from the prediction gives the keyframe
+    within a stride of it, its inliers reprojecting within the threshold."""
+    import cv2
+    from pathlib import Path
+
+    from fusion.sequence.sfm import SfMConfig, pnp_pose
+
+    data = np.load(Path(__file__).parent / "data" / "pnp_diverging_refinement.npz")
+    config = SfMConfig()
+    R, t = pnp_pose(data["points"], data["uv"], data["K"], data["R_pred"], data["t_pred"], config)
+    assert np.linalg.norm(t - data["t_pred"]) < 2.0  # the car drives 1.7 m between these keyframes
+    rvec, _ = cv2.Rodrigues(R.T)
+    projected, _ = cv2.projectPoints(data["points"], rvec, -R.T @ t, data["K"], None)
+    error = np.linalg.norm(projected.reshape(-1, 2) - data["uv"], axis=1)
+    assert np.sum(error < config.pnp_threshold) >= 0.5 * len(error)
+
+
 @pytest.mark.slow
 def test_every_method_end_to_end(runs, drive):
     n = drive.measurements.n_keyframes

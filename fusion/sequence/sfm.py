@@ -186,6 +186,40 @@ class Views:
     uv: np.ndarray
 
 
+def pnp_pose(points: np.ndarray, uv: np.ndarray, K: np.ndarray, R_pred: np.ndarray, t_pred: np.ndarray,
+             config: SfMConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """The camera pose (R camera-to-world, t centre) from known points and their pixels: P3P (AP3P)
+    inside RANSAC, refined on its inliers. A minimal solution can put the points behind the camera or
+    flip the pose, and the refinement can diverge (a few points at 10^6 m after a local BA: a pose
+    10^5 m off whose inliers reprojected at 200 px, suburban world 4): such a pose is refused and
+    RANSAC retried from the prediction (R_pred, t_pred) with iterative PnP. None if both are refused."""
+    rvec0, _ = cv2.Rodrigues(R_pred.T)
+    tvec0 = (-R_pred.T @ t_pred).reshape(3, 1)
+    for flags, guess in ((cv2.SOLVEPNP_AP3P, False), (cv2.SOLVEPNP_ITERATIVE, True)):
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            points, uv, K, None, rvec0, tvec0, useExtrinsicGuess=guess, iterationsCount=config.pnp_iterations,
+            reprojectionError=config.pnp_threshold, confidence=0.999, flags=flags)
+        if not ok or inliers is None or len(inliers) < config.pnp_min_points:
+            continue
+        inliers = inliers.ravel()
+        ok, rvec, tvec = cv2.solvePnP(points[inliers], uv[inliers], K, None, rvec, tvec,
+                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        projected, _ = cv2.projectPoints(points[inliers], rvec, tvec, K, None)
+        kept = np.sum(np.linalg.norm(projected.reshape(-1, 2) - uv[inliers], axis=1) < config.pnp_threshold)
+        R_cw, _ = cv2.Rodrigues(rvec)
+        R, t = R_cw.T, (-R_cw.T @ tvec).ravel()
+        if kept >= max(config.pnp_min_points, len(inliers) // 2) and _plausible(R, t, R_pred, points[inliers]):
+            return R, t
+    return None
+
+
+def _plausible(R: np.ndarray, t: np.ndarray, R_pred: np.ndarray, points: np.ndarray) -> bool:
+    """Points in front of the camera, and a rotation within 45 degrees of the prediction."""
+    in_front = np.mean((points - t) @ R[:, 2] > 0)
+    cos = (np.trace(R_pred.T @ R) - 1.0) / 2.0
+    return in_front > 0.9 and cos > np.cos(np.radians(45.0))
+
+
 class IncrementalSfM:
     """The map: keyframe poses, 3D points and observations, grown one keyframe at a time.
 
@@ -451,40 +485,12 @@ class IncrementalSfM:
         known = known[self._alive[o.point[known]]]
         if len(known) < cfg.pnp_min_points:
             raise SfMFailure(f"keyframe {j}: {len(known)} reconstructed points in view, need {cfg.pnp_min_points}")
-        obj = self._points[o.point[known]]
-        img = o.uv[known]
-        # P3P (AP3P) inside RANSAC; a minimal solution can put the points behind the camera, or
-        # flip the pose: such a pose is refused and RANSAC retried from the constant-velocity
-        # prediction with iterative PnP
         R_pred, t_pred = self._predict_pose(j)
-        pose = None
-        for flags, guess in ((cv2.SOLVEPNP_AP3P, False), (cv2.SOLVEPNP_ITERATIVE, True)):
-            rvec0, _ = cv2.Rodrigues(R_pred.T)
-            tvec0 = (-R_pred.T @ t_pred).reshape(3, 1)
-            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-                obj, img, self.K, None, rvec0, tvec0, useExtrinsicGuess=guess, iterationsCount=cfg.pnp_iterations,
-                reprojectionError=cfg.pnp_threshold, confidence=0.999, flags=flags)
-            if not ok or inliers is None or len(inliers) < cfg.pnp_min_points:
-                continue
-            inliers = inliers.ravel()
-            ok, rvec, tvec = cv2.solvePnP(obj[inliers], img[inliers], self.K, None, rvec, tvec,
-                                          useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-            R_cw, _ = cv2.Rodrigues(rvec)
-            R, t = R_cw.T, (-R_cw.T @ tvec).ravel()
-            if self._plausible(R, t, R_pred, obj[inliers]):
-                pose = R, t
-                break
+        pose = pnp_pose(self._points[o.point[known]], o.uv[known], self.K, R_pred, t_pred, cfg)
         if pose is None:
             raise SfMFailure(f"keyframe {j}: no plausible P3P RANSAC pose with {cfg.pnp_min_points} inliers")
         self._R[j], self._t[j] = pose
         self._posed[j] = True  # RANSAC's outliers are judged again after the local BA
-
-    @staticmethod
-    def _plausible(R: np.ndarray, t: np.ndarray, R_pred: np.ndarray, points: np.ndarray) -> bool:
-        """Points in front of the camera, and a rotation within 45 degrees of the prediction."""
-        in_front = np.mean((points - t) @ R[:, 2] > 0)
-        cos = (np.trace(R_pred.T @ R) - 1.0) / 2.0
-        return in_front > 0.9 and cos > np.cos(np.radians(45.0))
 
     def _predict_pose(self, j: int) -> tuple[np.ndarray, np.ndarray]:
         if j >= 2 and self._posed[j - 1] and self._posed[j - 2]:
