@@ -208,7 +208,10 @@ def pnp_pose(points: np.ndarray, uv: np.ndarray, K: np.ndarray, R_pred: np.ndarr
         kept = np.sum(np.linalg.norm(projected.reshape(-1, 2) - uv[inliers], axis=1) < config.pnp_threshold)
         R_cw, _ = cv2.Rodrigues(rvec)
         R, t = R_cw.T, (-R_cw.T @ tvec).ravel()
-        if kept >= max(config.pnp_min_points, len(inliers) // 2) and _plausible(R, t, R_pred, points[inliers]):
+        if kept < max(config.pnp_min_points, len(inliers) // 2):
+            log.info("PnP refined on %d inliers reprojects %d of them within %.0f px: refused",
+                     len(inliers), kept, config.pnp_threshold)
+        elif _plausible(R, t, R_pred, points[inliers]):
             return R, t
     return None
 
