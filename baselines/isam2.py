@@ -77,9 +77,17 @@ def isam2_params(relinearize_threshold: float, relinearize_skip: int, partial_re
     from the cliques an update touched, not over every variable, so that the periodic
     relinearisation costs what the recent change needs, not the map's size (isam2-window in the
     limit study: the median keyframe 0.105 -> 0.059 s on the quick drive, 0.104 -> 0.067 s on
-    KITTI-07, its errors equal within the study's CIs; docs/facts.md)."""
+    KITTI-07, its errors equal within the study's CIs; docs/facts.md). The threshold is per kind of
+    variable: poses and points at ``relinearize_threshold``, the GPS bias (markov) never. Its
+    factors are linear in it, so relinearising it changes no linear factor, yet it re-eliminated
+    the cliques from the relinearised bias to the root: iSAM2 markov's relinearising updates were 46 %
+    of its smoother time on a suburban world (docs/facts.md)."""
     params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(relinearize_threshold)
+    thresholds = gtsam.ISAM2ThresholdMap()  # by the keys' symbols (X, L, B); GTSAM needs every one
+    thresholds.insert(("x", np.full(6, relinearize_threshold)))
+    thresholds.insert(("l", np.full(3, relinearize_threshold)))
+    thresholds.insert(("b", np.full(2, np.inf)))
+    params.setRelinearizeThreshold(thresholds)
     params.relinearizeSkip = relinearize_skip
     params.enablePartialRelinearizationCheck = partial_relinearization
     return params

@@ -186,3 +186,30 @@ def test_the_points_a_smoother_does_not_estimate_move_with_the_keyframe_it_corre
     estimator._carry_young_points(j - 5, j, R_old, t_old, estimated)
     np.testing.assert_allclose((view.points[young] - view.t[j]) @ view.R[j], in_camera, atol=1e-9)
     np.testing.assert_array_equal(view.points[kept], before_kept)
+
+
+def test_the_smoothers_relinearise_poses_but_never_the_linear_gps_bias():
+    """``isam2_params``: a pose whose update exceeds the threshold is relinearised, a bias variable
+    never (its factors are linear in it), however far it moves."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, X
+
+    from baselines.isam2 import gauss_markov_factor, gps_fix_factor, isam2_params
+
+    isam = gtsam.ISAM2(isam2_params(1.0, 1, partial_relinearization=False))
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    values.insert(X(0), gtsam.Pose3())
+    values.insert(B(0), np.zeros(2))
+    values.insert(B(1), np.zeros(2))
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(gtsam.Rot3(), np.array([20.0, 0.0, 0.0])),
+                                     gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
+    graph.add(gtsam.PriorFactorPoint2(B(0), np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, 10.0)))
+    graph.add(gauss_markov_factor(B(0), B(1), 0.9, gtsam.noiseModel.Isotropic.Sigma(2, 1.0)))
+    for key in (B(0), B(1)):  # fixes 5 m north of the pose's prior: the bias takes them
+        graph.add(gps_fix_factor([X(0)], [1.0], key, np.array([20.0, 5.0, 0.0]), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    isam.update(graph, values)
+    isam.update()  # the relinearisation check, one update later
+    theta = isam.getLinearizationPoint()
+    np.testing.assert_allclose(theta.atPose3(X(0)).translation(), [20.0, 0.0, 0.0], atol=0.05)  # relinearised
+    np.testing.assert_allclose(theta.atPoint2(B(1)), [0.0, 0.0])  # never: still where it was inserted
+    np.testing.assert_allclose(isam.calculateEstimate().atPoint2(B(1)), [0.0, 5.0], atol=0.1)
