@@ -4,12 +4,12 @@
 
 The compiled kernels (``solver/kernels.py``, ``factors/projection.py``, ``solver/models.py``) are
 compiled at their first call and cached on disk (``cache=True``). Without this step a fresh install's
-first refine spends about 20 s compiling (docs/facts.md, "A first call's compilation"); after it, any
+first refine spends about 14 s compiling (docs/facts.md, "A first call's compilation"); after it, any
 process loads them in about a second. This refines one small synthetic window down every path whose
 kernels a program can reach: the compiled projection factors and GTSAM's generic linearisation (with
 pose blocks, and with scalar rows for other variables), each with the dense and the banded reduced
 system, with a white and with a Gauss-Markov GPS error, by IBA and by EBA (UBA shares IBA's
-kernels): about 41 s, once. numba keeps the cache beside the sources, or in its user-wide cache
+kernels): about 36 s, once. numba keeps the cache beside the sources, or in its user-wide cache
 directory (``NUMBA_CACHE_DIR``) where those are read-only.
 """
 

@@ -430,3 +430,35 @@ def test_the_online_markov_fusion_in_a_noise_free_world_returns_the_truth():
     assert errors.max() < 0.1 and np.median(errors) < 0.01, errors
     assert (result.table()["status"] == "fused").sum() > 0.8 * world.measurements.n_keyframes
     assert np.linalg.norm(result.trajectory.positions - truth, axis=1).max() < 0.1
+
+
+def test_a_markov_window_whose_map_left_its_targets_constrains_its_newest_keyframe_alone(drive):
+    """--gps-bias markov: every free keyframe that the filter saw is constrained to its target,
+    unless the newest keyframe's x* is more than NEWEST_ONLY_DISTANCE from its own: then it alone."""
+    from dataclasses import replace as replace_fields
+
+    from gtsam.symbol_shorthand import X
+
+    from fusion import IBA
+    from fusion.sequence import FusionPipeline, PipelineConfig
+    from fusion.sequence.pipeline import NEWEST_ONLY_DISTANCE
+    from fusion.sequence.run import gps_at_keyframes, keyframes
+
+    pipeline = FusionPipeline(drive.calibration, IBA(), PipelineConfig(gps_bias="markov"))
+    for keyframe in keyframes(drive, gps_at_keyframes(drive)):
+        pipeline.add_keyframe(keyframe)
+        j = keyframe.index
+        if len(pipeline.bias.smoothed()) > 20 and pipeline.gps[j] is not None:
+            break
+    window = pipeline.sfm.window(j, pipeline.config.k)
+    x_star = window.state
+    e_star = window.model.error(x_star)
+    near = pipeline._problem(window, x_star, e_star, j, pipeline.gps[j])
+    target = pipeline.bias.smoothed([j])[j]
+    assert np.linalg.norm(x_star.t[window.row(j), :2] - target) < NEWEST_ONLY_DISTANCE
+    assert len(near.gps) > 10 and X(j) in near.gps
+    t = x_star.t.copy()
+    t[window.row(j), :2] = target + np.array([NEWEST_ONLY_DISTANCE + 0.5, 0.0])
+    far = pipeline._problem(window, replace_fields(x_star, t=t), e_star, j, pipeline.gps[j])
+    assert list(far.gps) == [X(j)]
+    np.testing.assert_allclose(far.gps[X(j)][:2], target)

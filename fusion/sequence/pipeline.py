@@ -36,6 +36,10 @@ from .sfm import IncrementalSfM, MapWindow, SfMFailure, SfMMap
 log = logging.getLogger(__name__)
 
 WARM_LAMBDA = (1e-6, 1e2)  # the clamp of a warm-started lambda ("warm" damping)
+# --gps-bias markov: a window whose newest keyframe is this far (m, horizontally, at x*) from its filter
+# target constrains that keyframe alone, as the paper's x1: the map has left its targets, and the
+# whole window's pull then let its scale collapse after a turn (docs/facts.md)
+NEWEST_ONLY_DISTANCE = 3.0
 
 
 class FrontEnd:
@@ -182,6 +186,7 @@ class FusionPipeline(FrontEnd):
         self._lambda: float | None = None  # the last accepted lambda of a fusion ("warm" damping)
         self.final_pass: dict | None = None  # what the global pass did (summary.json)
         self.bias: GPSBiasTracker | None = None  # the GPS bias filter (``gps_bias="markov"``)
+        self.newest_only = 0  # markov windows that constrained their newest keyframe alone
         if config.gps_bias == "markov":  # fed by the SfM alone, run beside the fused map
             alone = FrontEnd(calibration, config, name=f"{self.name}-odometry")
             self.bias = GPSBiasTracker(alone, config.gps_noise(), SfMDrift(*config.sfm_drift))
@@ -200,6 +205,9 @@ class FusionPipeline(FrontEnd):
     def finish(self) -> None:
         """After the last keyframe: the "global" pass if asked (``final="global"``); with the GPS bias
         filter, its targets are the smoothed positions."""
+        if self.bias is not None:
+            log.info("%s: %d windows constrained their newest keyframe alone (more than %.0f m from its target)",
+                     self.name, self.newest_only, NEWEST_ONLY_DISTANCE)
         if self.config.final == "global" and self.strategy is not None and self.registration.registered:
             targets = None
             if self.bias is not None:
@@ -298,9 +306,14 @@ class FusionPipeline(FrontEnd):
         every free keyframe the filter saw, each at its position smoothed by the filter given the fixes
         so far (a fixed-lag smoother over the window: a keyframe's last window, k - 1 keyframes later,
         sets its final position), its height the GPS's, weighted ``HEIGHT_WEIGHT`` times its horizontal
-        position."""
+        position; the newest keyframe alone when it is more than ``NEWEST_ONLY_DISTANCE`` from its
+        target (the map has left its targets)."""
         if self.bias is not None:
             targets = self.bias.smoothed([int(i) for i in window.free if int(i) not in self.gated])
+            newest = targets.get(j)
+            if newest is not None and np.linalg.norm(x_star.t[window.row(j)][:2] - newest) > NEWEST_ONLY_DISTANCE:
+                targets = {j: newest}
+                self.newest_only += 1
             view = self.sfm.map
             fixes = {int(X(i)): np.r_[xy, self.gps[i][2] if self.gps[i] is not None else view.t[i, 2]]
                      for i, xy in targets.items()}
