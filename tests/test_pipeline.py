@@ -432,9 +432,10 @@ def test_the_online_markov_fusion_in_a_noise_free_world_returns_the_truth():
     assert np.linalg.norm(result.trajectory.positions - truth, axis=1).max() < 0.1
 
 
-def test_a_markov_window_whose_map_left_its_targets_constrains_its_newest_keyframe_alone(drive):
-    """--gps-bias markov: every free keyframe that the filter saw is constrained to its target,
-    unless the newest keyframe's x* is more than NEWEST_ONLY_DISTANCE from its own: then it alone."""
+def test_a_markov_window_whose_map_left_its_targets_tries_its_newest_keyframe_alone_first(drive):
+    """--gps-bias markov: every free keyframe that the filter saw is constrained to its target; when
+    the newest keyframe's x* is more than NEWEST_ONLY_DISTANCE from its own, the newest keyframe alone
+    is tried first, then the whole window."""
     from dataclasses import replace as replace_fields
 
     from gtsam.symbol_shorthand import X
@@ -453,12 +454,13 @@ def test_a_markov_window_whose_map_left_its_targets_constrains_its_newest_keyfra
     window = pipeline.sfm.window(j, pipeline.config.k)
     x_star = window.state
     e_star = window.model.error(x_star)
-    near = pipeline._problem(window, x_star, e_star, j, pipeline.gps[j])
     target = pipeline.bias.smoothed([j])[j]
     assert np.linalg.norm(x_star.t[window.row(j), :2] - target) < NEWEST_ONLY_DISTANCE
+    (near,) = pipeline._problems(window, x_star, e_star, j, pipeline.gps[j])
     assert len(near.gps) > 10 and X(j) in near.gps
     t = x_star.t.copy()
     t[window.row(j), :2] = target + np.array([NEWEST_ONLY_DISTANCE + 0.5, 0.0])
-    far = pipeline._problem(window, replace_fields(x_star, t=t), e_star, j, pipeline.gps[j])
-    assert list(far.gps) == [X(j)]
-    np.testing.assert_allclose(far.gps[X(j)][:2], target)
+    newest, whole = pipeline._problems(window, replace_fields(x_star, t=t), e_star, j, pipeline.gps[j])
+    assert list(newest.gps) == [X(j)]
+    np.testing.assert_allclose(newest.gps[X(j)][:2], target)
+    assert sorted(whole.gps) == sorted(near.gps)

@@ -37,8 +37,9 @@ log = logging.getLogger(__name__)
 
 WARM_LAMBDA = (1e-6, 1e2)  # the clamp of a warm-started lambda ("warm" damping)
 # --gps-bias markov: a window whose newest keyframe is this far (m, horizontally, at x*) from its filter
-# target constrains that keyframe alone, as the paper's x1: the map has left its targets, and the
-# whole window's pull then let its scale collapse after a turn (docs/facts.md)
+# target constrains that keyframe alone first, as the paper's x1 (the whole window if its strategy rejects
+# that): the map has left its targets, and the whole window's pull let its scale collapse after a turn
+# (docs/facts.md)
 NEWEST_ONLY_DISTANCE = 3.0
 
 
@@ -269,13 +270,17 @@ class FusionPipeline(FrontEnd):
             return
         pull = np.zeros(3)
         try:
-            problem = self._problem(window, x_star, e_star, j, gps)
             strategy = self._strategy()
-            result = strategy.refine(problem)
-            if self.bias is not None and not result.accepted and result.trace:
-                # every free keyframe pulled is more nonlinear than the paper's newest one: when all It_max
-                # steps were rejected, the damping schedule continues where it stopped (docs/methods.md)
-                result = replace(strategy, lambda_init=result.trace[-1].lambda_ * strategy.lambda_factor).refine(problem)
+            problems = self._problems(window, x_star, e_star, j, gps)
+            self.newest_only += len(problems) > 1
+            for problem in problems:
+                result = strategy.refine(problem)
+                if self.bias is not None and not result.accepted and result.trace:
+                    # every free keyframe pulled is more nonlinear than the paper's newest one: when all It_max
+                    # steps were rejected, the damping schedule continues where it stopped (docs/methods.md)
+                    result = replace(strategy, lambda_init=result.trace[-1].lambda_ * strategy.lambda_factor).refine(problem)
+                if result.accepted:
+                    break
         except FusionError as exc:
             log.warning("keyframe %d: fusion failed: %s", j, exc)
             report.status = KeyframeStatus.FUSION_FAILED
@@ -296,7 +301,7 @@ class FusionPipeline(FrontEnd):
         self.gate.record(keyframe_time, offset, pull)
         self._uncertainty(report, window, state, j)
 
-    def _problem(self, window: MapWindow, x_star, e_star: float, j: int, gps: np.ndarray) -> FusionProblem:
+    def _problems(self, window: MapWindow, x_star, e_star: float, j: int, gps: np.ndarray) -> list[FusionProblem]:
         """The paper's problem: x1 the newest keyframe, at its GPS. With ``gps_keyframes="window"``
         (beyond the paper) its target is the GPS of the whole window carried to it by the SfM's own
         motion, g~_j = t_j(x*) + mean_i (g_i - t_i(x*)) over the window's keyframes whose fix the gate
@@ -306,26 +311,30 @@ class FusionPipeline(FrontEnd):
         every free keyframe the filter saw, each at its position smoothed by the filter given the fixes
         so far (a fixed-lag smoother over the window: a keyframe's last window, k - 1 keyframes later,
         sets its final position), its height the GPS's, weighted ``HEIGHT_WEIGHT`` times its horizontal
-        position; the newest keyframe alone when it is more than ``NEWEST_ONLY_DISTANCE`` from its
-        target (the map has left its targets)."""
+        position. When the newest keyframe is more than ``NEWEST_ONLY_DISTANCE`` from its target (the
+        map has left its targets), the newest keyframe alone comes first, the whole window second (if
+        the first is rejected). The fusion takes the first problem its strategy accepts."""
         if self.bias is not None:
             targets = self.bias.smoothed([int(i) for i in window.free if int(i) not in self.gated])
+            view = self.sfm.map
+
+            def problem(chosen: dict[int, np.ndarray]) -> FusionProblem:
+                fixes = {int(X(i)): np.r_[xy, self.gps[i][2] if self.gps[i] is not None else view.t[i, 2]]
+                         for i, xy in chosen.items()}
+                return FusionProblem._from_arrays(window.model, x_star, fixes, e_star=e_star,
+                                                  axis_weights=TARGET_AXIS_WEIGHTS)
+
             newest = targets.get(j)
             if newest is not None and np.linalg.norm(x_star.t[window.row(j)][:2] - newest) > NEWEST_ONLY_DISTANCE:
-                targets = {j: newest}
-                self.newest_only += 1
-            view = self.sfm.map
-            fixes = {int(X(i)): np.r_[xy, self.gps[i][2] if self.gps[i] is not None else view.t[i, 2]]
-                     for i, xy in targets.items()}
-            return FusionProblem._from_arrays(window.model, x_star, fixes, e_star=e_star,
-                                              axis_weights=TARGET_AXIS_WEIGHTS)
+                return [problem({j: newest}), problem(targets)]
+            return [problem(targets)]
         if self.config.gps_keyframes == "window":
             fixes = [(window.row(int(i)), self.gps[i]) for i in window.free
                      if self.gps[i] is not None and i not in self.gated and i >= self.registration.segment[0]]
             offsets = [g - x_star.t[row] for row, g in fixes] or [gps - x_star.t[window.row(j)]]
             gps = x_star.t[window.row(j)] + np.mean(offsets, axis=0)
-        return FusionProblem._from_arrays(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm,
-                                          e_star=e_star)
+        return [FusionProblem._from_arrays(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm,
+                                           e_star=e_star)]
 
     def _strategy(self) -> Strategy:
         """The paper's strategy, or ("warm" damping) one whose lambda starts from the last accepted
