@@ -83,10 +83,9 @@ def isam2_params(relinearize_threshold: float, relinearize_skip: int, partial_re
     the cliques from the relinearised bias to the root: iSAM2 markov's relinearising updates were 46 %
     of its smoother time on a suburban world (docs/facts.md)."""
     params = gtsam.ISAM2Params()
-    thresholds = gtsam.ISAM2ThresholdMap()  # by the keys' symbols (X, L, B); GTSAM needs every one
-    thresholds.insert(("x", np.full(6, relinearize_threshold)))
-    thresholds.insert(("l", np.full(3, relinearize_threshold)))
-    thresholds.insert(("b", np.full(2, np.inf)))
+    thresholds = gtsam.ISAM2ThresholdMap()  # by the keys' symbols; GTSAM needs one for every symbol used
+    for key, dim, threshold in ((X(0), 6, relinearize_threshold), (L(0), 3, relinearize_threshold), (B(0), 2, np.inf)):
+        thresholds.insert((chr(gtsam.Symbol(key).chr()), np.full(dim, threshold)))
     params.setRelinearizeThreshold(thresholds)
     params.relinearizeSkip = relinearize_skip
     params.enablePartialRelinearizationCheck = partial_relinearization
