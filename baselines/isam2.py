@@ -72,6 +72,16 @@ MAX_REBUILDS = 20  # points dropped one after the other when a rebuild still fai
 MARGINALISE_EVERY = 10
 
 
+def held_linearization_point(isam: gtsam.ISAM2) -> gtsam.Values:
+    """iSAM2's own linearisation point, as a Python object that wraps it (no copy), to be held as long
+    as ``isam`` is used. A ``CustomFactor`` (the markov GPS factors) gets the Values it is evaluated
+    at as a Python object: pybind11 reuses an object that already wraps the C++ Values and otherwise
+    copies it, and iSAM2 evaluates its factors at its whole linearisation point, so every callback
+    copied the map (an update with one such factor: 81 ms with 50,000 points, 4.8 ms with the
+    point held; docs/facts.md)."""
+    return isam.getLinearizationPoint()
+
+
 def isam2_params(relinearize_threshold: float, relinearize_skip: int, partial_relinearization: bool) -> gtsam.ISAM2Params:
     """Both smoothers' iSAM2 settings. ``partial_relinearization``: check relinearisation top-down
     from the cliques an update touched, not over every variable, so that the periodic
@@ -128,6 +138,7 @@ class _Smoother:
         self.in_graph_points: set[int] = set()
         self.started = False
         self.update_seconds: list[float] = []
+        self.theta: gtsam.Values | None = None  # the smoother's linearisation point, held (held_linearization_point)
 
     # --- Estimator -------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:
@@ -382,7 +393,7 @@ class ISAM2Estimator(_Smoother):
         t0 = time.perf_counter()
         try:
             if self.isam is None:
-                self.isam = gtsam.ISAM2(self.params)
+                self._new_isam()
             self.isam.update(graph, values)
             self.all_factors.push_back(graph)
             ok = True
@@ -399,7 +410,7 @@ class ISAM2Estimator(_Smoother):
             self.in_graph_points -= drop
             self.all_factors = _without_points(self.all_factors, drop)
             try:
-                self.isam = gtsam.ISAM2(self.params)
+                self._new_isam()
                 self.isam.update(self.all_factors, self._map_values(self.all_factors))
                 return
             except RuntimeError as exc:
@@ -409,6 +420,10 @@ class ISAM2Estimator(_Smoother):
                 log.warning("iSAM2 rebuild failed near point(s) %s: dropped", sorted(named))
                 drop = named
         raise MethodError(f"iSAM2 cannot be rebuilt after dropping points {MAX_REBUILDS} times")
+
+    def _new_isam(self) -> None:
+        self.isam = gtsam.ISAM2(self.params)
+        self.theta = held_linearization_point(self.isam)
 
     def _map_values(self, factors: gtsam.NonlinearFactorGraph) -> gtsam.Values:
         values = gtsam.Values()
@@ -471,8 +486,12 @@ class FixedLagEstimator(_Smoother):
     def _start(self, j: int) -> None:
         """The window's first update: its keyframes, their GPS, points and a prior on its oldest
         keyframe (the gauge; later, marginalisation carries it)."""
-        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, self.params)
+        self._new_smoother()
         self._commit(j, *self._window_factors(j, set()))
+
+    def _new_smoother(self) -> None:
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, self.params)
+        self.theta = held_linearization_point(self.smoother.getISAM2())
 
     def _window_factors(self, j: int, drop: set[int]) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, dict]:
         """Everything of the window ending at keyframe j at the front end's values, without ``drop``."""
@@ -521,7 +540,7 @@ class FixedLagEstimator(_Smoother):
         a point (a pose, a bias), as ``ISAM2Estimator._restart``. Reported as a map reset, which the
         study counts as a failure; the keyframes before j keep their estimates."""
         self.origin = j
-        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, self.params)
+        self._new_smoother()
         self._commit(j, *self._window_factors(j, set()))
 
     def _commit(self, j: int, graph, values, stamps) -> bool:
@@ -556,7 +575,7 @@ class FixedLagEstimator(_Smoother):
 
     def _rebuild(self, j: int, drop: set[int]) -> None:
         for _ in range(MAX_REBUILDS):
-            self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag, self.params)
+            self._new_smoother()
             try:
                 self.smoother.update(*self._window_factors(j, drop))
                 return

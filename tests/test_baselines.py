@@ -213,3 +213,40 @@ def test_the_smoothers_relinearise_poses_but_never_the_linear_gps_bias():
     np.testing.assert_allclose(theta.atPose3(X(0)).translation(), [20.0, 0.0, 0.0], atol=0.05)  # relinearised
     np.testing.assert_allclose(theta.atPoint2(B(1)), [0.0, 0.0])  # never: still where it was inserted
     np.testing.assert_allclose(isam.calculateEstimate().atPoint2(B(1)), [0.0, 5.0], atol=0.1)
+
+
+def test_a_gps_factor_sees_the_held_linearization_point_itself_not_a_copy():
+    """``held_linearization_point``: while a Python object wraps iSAM2's linearisation point, a
+    ``CustomFactor`` evaluated by iSAM2 is given that very object (pybind11 reuses it); without it,
+    every evaluation is given a copy of the whole Values."""
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    from baselines.isam2 import held_linearization_point
+
+    seen = []
+
+    def error(this, values, H):
+        seen.append(values)
+        if H is not None:
+            H[0] = np.hstack([np.zeros((3, 3)), values.atPose3(this.keys()[0]).rotation().matrix()])
+        return values.atPose3(this.keys()[0]).translation()
+
+    def update(isam, key):
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        values.insert(X(key), gtsam.Pose3())
+        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, 1.0), [X(key)], error))
+        graph.add(gtsam.PriorFactorPose3(X(key), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
+        isam.update(graph, values)
+
+    free = gtsam.ISAM2()
+    update(free, 0)
+    update(free, 1)
+    assert len(seen) >= 2 and len({id(values) for values in seen}) == len(seen)  # a new copy each time
+    isam = gtsam.ISAM2()
+    held = held_linearization_point(isam)
+    seen.clear()
+    update(isam, 0)
+    update(isam, 1)
+    assert len(seen) >= 2 and all(values is held for values in seen)
+    assert held.exists(X(1))  # the live linearisation point, not a snapshot
