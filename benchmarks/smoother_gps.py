@@ -37,10 +37,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=1)
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        scenario = args.scenario
+        scenario, name = args.scenario, str(args.scenario)
         if scenario is None:
             from .reproduce import CONFIGS
-            scenario = Path(tmp) / "quick"
+            scenario, name = Path(tmp) / "quick", "the quick drive"
             subprocess.run([sys.executable, "-m", "benchmarks.cli", "simulate", "--config", str(CONFIGS / "quick.toml"),
                             "--out", str(scenario)], check=True, stdout=subprocess.DEVNULL)
         for method in args.smoothers.split(","):
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> None:
                     seconds[gps].append(summary["wall_s"])
                     error[gps] = summary["location_error_gt_m"]["mean"]
             white, markov = min(seconds["white"]), min(seconds["markov"])
-            print(f"{method} over {scenario}: white {', '.join(f'{s:.1f}' for s in seconds['white'])} s "
+            print(f"{method} over {name}: white {', '.join(f'{s:.1f}' for s in seconds['white'])} s "
                   f"(m_gt {error['white']:.2f} m), markov {', '.join(f'{s:.1f}' for s in seconds['markov'])} s "
                   f"(m_gt {error['markov']:.2f} m); markov / white {markov / white:.2f} (best of {args.repeats})")
 
