@@ -158,7 +158,9 @@ def study(folder: Path, title: str, command: str) -> list[str]:
     if meta.exists():
         data = json.loads(meta.read_text())
         config = data["config"]
-        run_s = pd.read_csv(folder / "study.csv").wall_s.sum()  # a resumed study's wall_s is its last part's
+        # the runs' own time (a resumed study's wall_s is its last part's); a study older than that
+        # record ran its online variants on their own: the sum of its rows
+        run_s = data.get("run_s", pd.read_csv(folder / "study.csv").wall_s.sum())
         parts[-1] += (f": {', '.join(config['drives'])}, seeds 1-{config['seeds']}, {data['runs']} runs, "
                       f"{run_s / 3600:.1f} h of run time, one core per run")
     summary = pd.read_csv(folder / "summary.csv")

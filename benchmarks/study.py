@@ -157,9 +157,11 @@ class World:
 
 
 def replicate_specs(config: StudyConfig) -> list[tuple[World, RunSpec]]:
-    """The replicate worlds' runs: ``replicate_methods`` at the first k."""
+    """The replicate worlds' runs: those of ``replicate_methods`` that the study runs, at the first k
+    (``--methods sfm`` runs no replicate of IBA)."""
+    chosen = [m for m in config.replicate_methods if m in config.methods]
     return [(World(d, s, r), run_spec(m, config.k[0])) for s in range(1, config.replicate_seeds + 1)
-            for d in config.drives for r in range(1, config.replicates + 1) for m in config.replicate_methods]
+            for d in config.drives for r in range(1, config.replicates + 1) for m in chosen]
 
 
 def perturbed(scenario, replicate: int):
@@ -193,6 +195,17 @@ def specs(config: StudyConfig) -> list[tuple[str, RunSpec]]:
     for k in config.k[1:]:
         out += [(m, run_spec(m, k)) for m in config.methods if _is_fusion(m) or m == "sfm"]
     return out
+
+
+def run_seconds(config: StudyConfig, rows: pd.DataFrame) -> float:
+    """The study's run time: each row's ``wall_s`` but those of the online variants whose offline
+    run (the same options with a final pass) also ran, since that run wrote them (its estimate before
+    the pass, ``parallel._with_online``) and its time includes theirs."""
+    labels = {label for label, _ in specs(config)}
+    twins = {(spec.online().label, spec.k) for label, spec in specs(config)
+             if spec.config.final != "none" and spec.online().label in labels}
+    counted = [(m, k) not in twins for m, k in zip(rows.method, rows.k)]
+    return float(rows.wall_s[counted].sum())
 
 
 def sweep_specs(config: StudyConfig) -> list[tuple[World, RunSpec]]:
@@ -519,6 +532,7 @@ def write_tables(out: Path, config: StudyConfig, rows: pd.DataFrame, sweep: pd.D
         spread = replicate_spread(replicas)
         written.append("replicates.csv")
     meta = {"config": _as_dict(config), "versions": versions(), "wall_s": time.perf_counter() - t0,
+            "run_s": run_seconds(config, rows),
             "runs": int(len(rows)) + int(len(sweep))}
     atomic_write(out / "study.json", lambda p: p.write_text(json.dumps(meta, indent=2, default=str) + "\n"))
     written.append("study.json")

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from .runner import FUSION_METHODS, atomic_write
+from .study import run_seconds
 
 
 def _fmt(v) -> str:
@@ -131,7 +132,8 @@ def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame
         f"{len(rows)} runs: drives {', '.join(drives)}; seeds 1-{config.seeds} per drive; "
         f"methods {', '.join(config.methods)}; k = {', '.join(map(str, config.k))} "
         f"(every method at k = {k1}, the fusion BAs and sfm at the others). Wall time {wall:.0f} s; the runs "
-        f"took {rows.wall_s.sum():.0f} s in all (a resumed study's wall time counts only what it ran).", "",
+        f"took {run_seconds(config, rows):.0f} s in all (a resumed study's wall time counts only what it ran; an "
+        "online variant is its offline run's estimate before the final pass, its time counted there).", "",
         "m_gt: mean location error against ground truth (m) of a run; ratio: m_gt over the GPS's m_gt in "
         "the same world; CIs: 95 % bootstrap (BCa) of the mean over worlds; failure: a map reset or a "
         "maximum error above 30 m (counted, never dropped); image ratio: the RMS reprojection error of the "
@@ -168,9 +170,9 @@ def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame
         parts += ["", f"Beyond the paper (k = {k1}): each variant against the GPS, the global iSAM2 and its own "
                   "method with the paper's defaults:", ""]
         for drive in drives + ["all"]:
-            for v in variants:
-                parts += [verdict_line(paired, drive, v, "gps", k1), verdict_line(paired, drive, v, "isam2", k1),
-                          verdict_line(paired, drive, v, v.split("+")[0], k1)]
+            for v in variants:  # isam2+markov's own method is the global iSAM2: its line once
+                parts += [verdict_line(paired, drive, v, other, k1)
+                          for other in dict.fromkeys(["gps", "isam2", v.split("+")[0]])]
     flat = rows[rows.method == "isam2-window"].dropna(subset=["update_flatness"])
     if len(flat):
         parts += ["", "isam2-window update time, median of the last tenth of a drive over that of the second "

@@ -82,6 +82,8 @@ def test_the_study_writes_its_tables(tiny_study):
     assert set(summary.drive) == {"tiny", "all"}
     paired = pd.read_csv(out / "paired.csv")
     assert set(paired.verdict) <= {"better", "worse", "no difference"}
+    verdicts = [line for line in (out / "report.md").read_text().splitlines() if " vs " in line]
+    assert verdicts and len(verdicts) == len(set(verdicts))  # each verdict said once
     # the world every method read, and a run's own summary, are the rows' sources
     from benchmarks.runner import measurements_hash
     from fusion.sequence import read_scenario
@@ -189,6 +191,29 @@ def test_a_method_label_carries_its_options():
     assert spec.name == "iba_k40_warm_global_fw10"
     assert run_spec("uba+global+markov+fw0.5", 30).name == "uba_k30_global_markov_fw0.5"
     assert run_spec("iba+global", 40).config.final_weight_scale == 1.0
+
+
+def test_the_run_time_counts_an_online_variant_inside_its_offline_run():
+    import pandas as pd
+
+    from benchmarks.study import run_seconds
+
+    config = StudyConfig(methods=("iba", "iba+markov", "iba+markov+global+statistical", "uba+markov"), k=(40,),
+                         drive={"paper": {}}, drives=("paper",))
+    rows = pd.DataFrame({"method": list(config.methods), "k": 40, "wall_s": [1.0, 2.0, 3.0, 4.0]})
+    assert run_seconds(config, rows) == 1.0 + 3.0 + 4.0  # iba+markov is iba+markov+global's first 2 s
+    assert run_seconds(replace(config, methods=("iba", "iba+markov")), rows[:2]) == 3.0  # nothing wrote it
+
+
+def test_the_replicates_run_the_chosen_methods_that_the_study_runs():
+    from benchmarks.study import replicate_specs
+
+    config = StudyConfig(methods=("sfm", "iba", "eba"), k=(40,), drive={"paper": {}, "quick": {}},
+                         drives=("paper", "quick"), replicates=2, replicate_methods=("iba", "iba+markov"))
+    runs = replicate_specs(config)
+    assert sorted((w.drive, w.replicate, spec.name) for w, spec in runs) == [
+        ("paper", 1, "iba_k40"), ("paper", 2, "iba_k40"), ("quick", 1, "iba_k40"), ("quick", 2, "iba_k40")]
+    assert replicate_specs(replace(config, methods=("sfm",))) == []
 
 
 def test_an_unreadable_study_config(tmp_path, capsys):
