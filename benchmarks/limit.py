@@ -69,7 +69,8 @@ TAIL_HORIZON, WORST_FRACTION = 10.0, 0.05
 # A world whose SfM broke (lost its scale at the start, say) is not of the drive's error model: its
 # 10 s shape mean square is this many times the model of the drive's other worlds (or more). Under the
 # model itself, the largest of 10 worlds was at most 3.6 times it in 45 simulated studies along the
-# quick and suburban drives' paths (tests/test_limit.py checks half of BROKEN); suburban's world 7 is at 48.
+# quick and suburban drives' paths (tests/test_limit.py checks half of BROKEN); an SfM that maps its first 20 s at
+# five times their length is at 48.
 BROKEN = 10.0
 TAIL = f"shape_{TAIL_HORIZON:.0f}s_worst{100 * WORST_FRACTION:.0f}pc_share"  # limit.csv's columns
 
