@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results.md"
 README = ROOT / "README.md"
 LIMIT = "study_limit"  # the reference whose limit.csv the README's limits table shows
+LIMIT_LONG = "study_limit_long"  # its methods of today on the two long drives
 
 # The studies, in the order the page shows them: (folder under benchmarks/reference, title, command)
 STUDIES = [
@@ -33,6 +34,10 @@ STUDIES = [
     (LIMIT, "The limit study: every default method beside the limits of this camera and this GPS",
      "gpsfusion study --methods sfm --jobs 2 --out DIR; gpsfusion study --drives quick,kitti07,suburban --jobs 2 "
      "--out DIR; python -m benchmarks.limit --study DIR"),
+    (LIMIT_LONG, "The long drives: the markov fusions beside the limits of the paper drive and KITTI-00",
+     "gpsfusion study --drives paper,kitti00 --methods sfm,gps,iba,iba+markov,uba+markov,"
+     "iba+markov+global+statistical,uba+markov+global+statistical,ekf+markov --jobs 2 --out DIR; "
+     "python -m benchmarks.limit --study DIR"),
     ("study", "Short drives, the paper's methods and the white baselines at k = 40 and 30, 10 seeds",
      "gpsfusion study --drives quick,kitti07 --methods sfm,gps,uba,iba,eba,isam2,isam2-window,ekf --k 40,30 "
      "--jobs 2 --out DIR (and sigma_sweep = [0.5, 2, 4] in a --config)"),
@@ -164,7 +169,7 @@ def study(folder: Path, title: str, command: str) -> list[str]:
         parts[-1] += (f": {', '.join(config['drives'])}, seeds 1-{config['seeds']}, {data['runs']} runs, "
                       f"{run_s / 3600:.1f} h of run time, one core per run")
     summary = pd.read_csv(folder / "summary.csv")
-    if folder.name not in ("study_quick", LIMIT) and summary.method.str.contains("markov").any():
+    if folder.name not in ("study_quick", LIMIT, LIMIT_LONG) and summary.method.str.contains("markov").any():
         parts += ["", EARLIER_MARKOV]
     parts += ["", markdown(study_summary(summary)), ""]
     paired = pd.read_csv(folder / "paired.csv")
