@@ -201,8 +201,9 @@ def run_seconds(config: StudyConfig, rows: pd.DataFrame) -> float:
     """The study's run time: each row's ``wall_s`` but those of the online variants whose offline
     run (the same options with a final pass) also ran, since that run wrote them (its estimate before
     the pass, ``parallel._with_online``) and its time includes theirs."""
-    labels = {label for label, _ in specs(config)}
-    twins = {(spec.online().label, spec.k) for label, spec in specs(config)
+    runs = specs(config)
+    labels = {label for label, _ in runs}
+    twins = {(spec.online().label, spec.k) for _, spec in runs
              if spec.config.final != "none" and spec.online().label in labels}
     counted = [(m, k) not in twins for m, k in zip(rows.method, rows.k)]
     return float(rows.wall_s[counted].sum())
