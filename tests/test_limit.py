@@ -154,3 +154,60 @@ def test_the_pipelines_filter_is_the_limits_filter():
         np.testing.assert_allclose(np.array([online[j] for j in range(len(path.t))]), filtered[n], atol=1e-9)
         offline = motion.smoothed()
         np.testing.assert_allclose(np.array([offline[j] for j in range(len(path.t))]), smoothed[n], atol=1e-9)
+
+
+def test_the_smoother_given_positions_is_the_gaussian_conditional_of_the_whole_drive():
+    """``DriftFilter.smooth(marks, given)``: exact positions at some states (the markov window's fixed
+    end and newest keyframe) condition the smoothed states as the joint Gaussian of the whole
+    linearised drive does, built here densely from the filter's own transitions, process noises and
+    fixes (its information matrix, inverted): the covariances to 1e-9, the given positions exactly,
+    and given the smoother's own means nothing moves."""
+    from fusion.sequence.drift_filter import DriftFilter, P as POS
+
+    noise, drift = GPSNoise(30.0, 3.2, 1.0), SfMDrift(0.002, 0.004, 0.01)  # a position term: Q invertible
+    f = DriftFilter(noise, drift, 0.0, np.zeros((1, 2)), np.zeros(1), position_sigma=10.0)
+    rng = np.random.default_rng(3)
+    updated = []
+    for k in range(1, 60):
+        f.predict(0.2 * k, rng.normal(0.0, 0.05, 1), np.array([[1.0 + 0.2 * rng.random(), 0.1 * rng.normal()]]))
+        if k % 4 == 0:
+            f.update(rng.normal(0.0, 3.0, (1, 2)) + f.position, gate=False)
+            updated.append(k)
+    m = len(f._updated)
+    H = np.zeros((2, 6))
+    H[:, POS], H[:, 4:6] = np.eye(2), np.eye(2)
+    info = np.zeros((6 * m, 6 * m))
+    info[:6, :6] = np.linalg.inv(f._updated[0][1][0])
+    for k in range(m - 1):
+        F = f._F[k][0]
+        Q = f._predicted[k][1][0] - F @ f._updated[k][1][0] @ F.T
+        Qi = np.linalg.inv(Q)
+        a, b = slice(6 * k, 6 * k + 6), slice(6 * k + 6, 6 * k + 12)
+        info[a, a] += F.T @ Qi @ F
+        info[a, b] -= F.T @ Qi
+        info[b, a] -= Qi @ F
+        info[b, b] += Qi
+    for k in updated:
+        info[6 * k:6 * k + 6, 6 * k:6 * k + 6] += H.T @ H / noise.sigma_white**2
+    joint = np.linalg.inv(info)
+
+    marks, ends = list(range(20, 45)), [19, 44]
+    states, covariances = f.smooth(marks)
+    for i, k in enumerate(marks):  # the smoother is the dense posterior
+        np.testing.assert_allclose(covariances[0, i], joint[6 * k:6 * k + 6, 6 * k:6 * k + 6], atol=1e-9)
+    mean_at = dict(zip(marks, states[0]))
+    same, _ = f.smooth(marks, {e: f.smooth([e])[0][0, 0, POS] for e in ends})
+    np.testing.assert_allclose(same[0], states[0], atol=1e-9)
+
+    given = {19: f.smooth([19])[0][0, 0, POS] + [2.0, -1.0], 44: mean_at[44][POS]}
+    conditioned, conditioned_cov = f.smooth(marks, given)
+    np.testing.assert_allclose(conditioned[0, -1, POS], given[44], atol=1e-9)
+    rows = np.concatenate([np.arange(6 * e, 6 * e + 2) for e in ends])  # the ends' positions
+    residual = np.concatenate([given[e] - f.smooth([e])[0][0, 0, POS] for e in ends])
+    for i, k in enumerate(marks):
+        block = np.arange(6 * k, 6 * k + 6)
+        gain = joint[np.ix_(block, rows)] @ np.linalg.inv(joint[np.ix_(rows, rows)])
+        np.testing.assert_allclose(conditioned[0, i], states[0, i] + gain @ residual, atol=1e-9)
+        np.testing.assert_allclose(conditioned_cov[0, i], joint[np.ix_(block, block)] - gain @ joint[np.ix_(rows, block)],
+                                   atol=1e-9)
+    assert np.linalg.norm(conditioned[0, 0, POS] - states[0, 0, POS]) > 1.0  # next to the moved end: moved with it

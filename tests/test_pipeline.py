@@ -464,3 +464,33 @@ def test_a_markov_window_whose_map_left_its_targets_tries_its_newest_keyframe_al
     assert list(newest.gps) == [X(j)]
     np.testing.assert_allclose(newest.gps[X(j)][:2], target)
     assert sorted(whole.gps) == sorted(near.gps)
+
+
+def test_a_markov_windows_targets_join_its_fixed_end_and_keep_the_filters_newest_estimate(drive):
+    """--gps-bias markov, a window past the map's first k keyframes: its targets are the smoother's
+    given its two ends (``_window_ends``): the fused map's position of the newest keyframe older
+    than the window, which no longer moves, and the newest keyframe's own smoothed position. So the
+    targets meet the fixed end exactly, the newest keyframe's is the filter's estimate, and a fix's
+    revision is a bend between them instead of a shift of the whole window."""
+    from fusion import IBA
+    from fusion.sequence import FusionPipeline, PipelineConfig
+    from fusion.sequence.run import gps_at_keyframes, keyframes
+
+    config = PipelineConfig(k=20, gps_bias="markov")
+    pipeline = FusionPipeline(drive.calibration, IBA(), config)
+    for keyframe in keyframes(drive, gps_at_keyframes(drive)):
+        pipeline.add_keyframe(keyframe)
+        j = keyframe.index
+        if j > 3 * config.k and pipeline.gps[j] is not None:
+            break
+    window = pipeline.sfm.window(j, config.k)
+    ends = pipeline._window_ends(window, j)
+    (end,) = set(ends) - {j}
+    assert end < window.free.min() and end in window.fixed
+    np.testing.assert_array_equal(ends[end], pipeline.sfm.map.t[end, :2])
+    free = [int(i) for i in window.free]
+    unconditioned = pipeline.bias.smoothed(free)
+    targets = pipeline.bias.smoothed([end] + free, ends)
+    np.testing.assert_allclose(targets[end], ends[end], atol=1e-9)
+    np.testing.assert_allclose(targets[j], unconditioned[j], atol=1e-9)
+    assert not np.allclose(targets[free[0]], unconditioned[free[0]], atol=1e-6)  # next to the end: bent to it

@@ -186,13 +186,17 @@ class DriftFilter:
         self._updated[-1] = (self.x.copy(), self.P.copy())
         return take
 
-    def smooth(self, marks: list[int] | np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def smooth(self, marks: list[int] | np.ndarray | None = None,
+               given: dict[int, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The Rauch-Tung-Striebel smoother of the data so far: the smoothed states (n, m, 6) and
         covariances (n, m, 6, 6) at ``marks`` (default: every state). The backward pass goes down to
-        the earliest mark only (a fixed-lag smoother when the marks are recent)."""
+        the earliest mark only (a fixed-lag smoother when the marks are recent). ``given`` {mark:
+        (n, 2) or (2,)}: the posterior given those horizontal positions too, as exact (``_given``)."""
         m = len(self._updated)
-        first = 0 if marks is None or not len(marks) else int(min(marks))
-        xs, Ps = [None] * m, [None] * m
+        given = {int(k): v for k, v in (given or {}).items()}
+        wanted = list(range(m)) if marks is None else [int(k) for k in marks]
+        first = min(wanted + list(given), default=m - 1)
+        xs, Ps, Cs = [None] * m, [None] * m, [None] * m
         xs[-1], Ps[-1] = self._updated[-1]
         for k in range(m - 2, first - 1, -1):
             x_u, P_u = self._updated[k]
@@ -201,8 +205,42 @@ class DriftFilter:
             C = P_u @ F.transpose(0, 2, 1) @ np.linalg.inv(P_p)
             xs[k] = x_u + np.einsum("nij,nj->ni", C, xs[k + 1] - x_p)
             Ps[k] = P_u + C @ (Ps[k + 1] - P_p) @ C.transpose(0, 2, 1)
-        marks = range(m) if marks is None else marks
-        return np.stack([xs[k] for k in marks], 1), np.stack([Ps[k] for k in marks], 1)
+            Cs[k] = C
+        if given:
+            return self._given(xs, Ps, Cs, wanted, given)
+        return np.stack([xs[k] for k in wanted], 1), np.stack([Ps[k] for k in wanted], 1)
+
+    def _given(self, xs: list, Ps: list, Cs: list, wanted: list[int], given: dict[int, np.ndarray]):
+        """Gaussian conditioning of the smoothed states on exact positions at the ``given`` marks. The
+        cross-covariances come from the smoother's gains C_k: Cov(x_a, x_b) = C_a C_(a+1) ... C_(b-1)
+        P_b for a <= b (the RTS lag covariances), swept once forward and once backward per given mark."""
+        anchors = sorted(given)
+        cross = []  # per anchor a: {k: Cov(x_k, position at a)} (n, 6, 2) for k in wanted and anchors
+        needed = set(wanted) | set(anchors)
+        for a in anchors:
+            cov, G = {}, np.broadcast_to(np.eye(6), Ps[a].shape).copy()
+            for k in range(a, max(needed) + 1):  # k >= a: Cov(x_k, x_a) = P_k (C_a ... C_(k-1))^T
+                if k in needed:
+                    cov[k] = Ps[k] @ G[:, P, :].transpose(0, 2, 1)
+                if k < len(Cs) and Cs[k] is not None:
+                    G = G @ Cs[k]
+            B = np.broadcast_to(np.eye(6), Ps[a].shape).copy()
+            for k in range(a - 1, min(needed) - 1, -1):  # k < a: Cov(x_k, x_a) = C_k ... C_(a-1) P_a
+                B = Cs[k] @ B
+                if k in needed:
+                    cov[k] = (B @ Ps[a])[:, :, P]
+            cross.append(cov)
+        S = np.concatenate([np.concatenate([cross[q][a][:, P, :] for q in range(len(anchors))], 2)
+                            for a in anchors], 1)  # (n, 2A, 2A): the anchors' joint position covariance
+        r = np.concatenate([np.broadcast_to(np.asarray(given[a], float), (self.n, 2)) - xs[a][:, P]
+                            for a in anchors], 1)
+        w = np.linalg.solve(S, r[..., None])[..., 0]
+        states, covariances = [], []
+        for k in wanted:
+            K = np.concatenate([cross[q][k] for q in range(len(anchors))], 2)  # (n, 6, 2A)
+            states.append(xs[k] + np.einsum("nij,nj->ni", K, w))
+            covariances.append(Ps[k] - K @ np.linalg.solve(S, K.transpose(0, 2, 1)))
+        return np.stack(states, 1), np.stack(covariances, 1)
 
     def correct_scale(self, factor: float) -> None:
         """The SfM's map was rescaled by ``factor`` (a refit of its registration): its steps from now
@@ -281,13 +319,16 @@ class MotionAndGPS:
         """The filter's horizontal position at each keyframe it saw (causal)."""
         return {j: p.copy() for j, p in self._estimates.items()}
 
-    def smoothed(self, keyframes: list[int] | None = None) -> dict[int, np.ndarray]:
+    def smoothed(self, keyframes: list[int] | None = None,
+                 given: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
         """The smoother's horizontal position, given every fix so far, at each of ``keyframes`` that
-        the filter saw (default: all of them, the whole drive)."""
+        the filter saw (default: all of them, the whole drive); ``given`` {keyframe: (2,)}: given
+        those keyframes' positions too, as exact (those the filter did not see are left out)."""
         keys = [j for j in (self._marks if keyframes is None else keyframes) if j in self._marks]
         if not keys:
             return {}
-        states, _ = self.filter.smooth([self._marks[j] for j in keys])
+        known = {self._marks[j]: xy for j, xy in (given or {}).items() if j in self._marks}
+        states, _ = self.filter.smooth([self._marks[j] for j in keys], known)
         return {j: states[0, i, :2].copy() for i, j in enumerate(keys)}
 
     @property

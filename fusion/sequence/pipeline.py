@@ -166,9 +166,11 @@ class GPSBiasTracker:
         self._pending = []
         self.motion.keyframe(j, keyframe.time, previous, pose, fixes)
 
-    def smoothed(self, keyframes: list[int] | None = None) -> dict[int, np.ndarray]:
-        """The smoothed horizontal positions given the fixes so far (``MotionAndGPS.smoothed``)."""
-        return self.motion.smoothed(keyframes) if self.motion.started else {}
+    def smoothed(self, keyframes: list[int] | None = None,
+                 given: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """The smoothed horizontal positions given the fixes so far, and ``given`` positions
+        (``MotionAndGPS.smoothed``)."""
+        return self.motion.smoothed(keyframes, given) if self.motion.started else {}
 
 
 class FusionPipeline(FrontEnd):
@@ -310,12 +312,13 @@ class FusionPipeline(FrontEnd):
         error grew to 11 m on the quick drive). With the GPS bias filter (``gps_bias="markov"``), x1 is
         every free keyframe the filter saw, each at its position smoothed by the filter given the fixes
         so far (a fixed-lag smoother over the window: a keyframe's last window, k - 1 keyframes later,
-        sets its final position), its height the GPS's, weighted ``HEIGHT_WEIGHT`` times its horizontal
-        position. When the newest keyframe is more than ``NEWEST_ONLY_DISTANCE`` from its target (the
+        sets its final position) and given the window's two ends (``_window_ends``), its height the
+        GPS's, weighted ``HEIGHT_WEIGHT`` times its horizontal position. When the newest keyframe is more than ``NEWEST_ONLY_DISTANCE`` from its target (the
         map has left its targets), the newest keyframe alone comes first, the whole window second (if
         the first is rejected). The fusion takes the first problem its strategy accepts."""
         if self.bias is not None:
-            targets = self.bias.smoothed([int(i) for i in window.free if int(i) not in self.gated])
+            targets = self.bias.smoothed([int(i) for i in window.free if int(i) not in self.gated],
+                                         self._window_ends(window, j))
             view = self.sfm.map
 
             def problem(chosen: dict[int, np.ndarray]) -> FusionProblem:
@@ -335,6 +338,24 @@ class FusionPipeline(FrontEnd):
             gps = x_star.t[window.row(j)] + np.mean(offsets, axis=0)
         return [FusionProblem._from_arrays(window.model, x_star, {int(X(j)): gps}, lever_arm=self.config.lever_arm,
                                            e_star=e_star)]
+
+    def _window_ends(self, window: MapWindow, j: int) -> dict[int, np.ndarray]:
+        """What the markov window's targets are conditioned on: the fused map's position of the newest
+        keyframe older than the window that the window's points tie it to (it no longer moves), and
+        the newest keyframe's own smoothed position. Each fix revises the smoother's estimate of the
+        whole window; unconditioned, the window is pulled as a block against its fixed end (after a
+        stop, by 2 m on the paper drive), which the images take up as rotations, and its height and
+        scale ran away. Given its ends, the revision is a bend between them as the SfM's drift model
+        allows it, the newest keyframe still at the filter's estimate (docs/facts.md)."""
+        older = window.fixed[window.fixed < window.free.min()]
+        if not len(older):
+            return {}
+        end = int(older.max())
+        ends = {end: self.sfm.map.t[end][:2].copy()}
+        newest = self.bias.smoothed([j]).get(j)
+        if newest is not None:
+            ends[j] = newest
+        return ends
 
     def _strategy(self) -> Strategy:
         """The paper's strategy, or ("warm" damping) one whose lambda starts from the last accepted
