@@ -313,9 +313,10 @@ class FusionPipeline(FrontEnd):
         every free keyframe the filter saw, each at its position smoothed by the filter given the fixes
         so far (a fixed-lag smoother over the window: a keyframe's last window, k - 1 keyframes later,
         sets its final position) and given the window's two ends (``_window_ends``), its height the
-        GPS's, weighted ``HEIGHT_WEIGHT`` times its horizontal position. When the newest keyframe is more than ``NEWEST_ONLY_DISTANCE`` from its target (the
-        map has left its targets), the newest keyframe alone comes first, the whole window second (if
-        the first is rejected). The fusion takes the first problem its strategy accepts."""
+        GPS's, weighted ``HEIGHT_WEIGHT`` times its horizontal position. When the newest keyframe is
+        more than ``NEWEST_ONLY_DISTANCE`` from its target (the map has left its targets), the newest
+        keyframe alone comes first, the whole window second (if the first is rejected). The fusion
+        takes the first problem its strategy accepts."""
         if self.bias is not None:
             targets = self.bias.smoothed([int(i) for i in window.free if int(i) not in self.gated],
                                          self._window_ends(window, j))
@@ -344,7 +345,7 @@ class FusionPipeline(FrontEnd):
         keyframe older than the window that the window's points tie it to (it no longer moves), and
         the newest keyframe's own smoothed position. Each fix revises the smoother's estimate of the
         whole window; unconditioned, the window is pulled as a block against its fixed end (after a
-        stop, by 2 m on the paper drive), which the images take up as rotations, and its height and
+        standstill, by 2 m on the paper drive), which the images take up as rotations, and its height and
         scale ran away. Given its ends, the revision is a bend between them as the SfM's drift model
         allows it, the newest keyframe still at the filter's estimate (docs/facts.md)."""
         older = window.fixed[window.fixed < window.free.min()]
