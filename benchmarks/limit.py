@@ -1,6 +1,6 @@
 """What any fusion of this camera with this GPS can reach: the SfM's error model, fitted, and the limits.
 
-    python -m benchmarks.limit --study DIR [--replicates 40] [--seed 2011]
+    python -m benchmarks.limit --study DIR [--replicates 40] [--seed 2011] [--lag 39]
 
 Over every world of a study directory (``gpsfusion study --out DIR``) with the run ``sfm_k40``:
 
@@ -19,10 +19,12 @@ Over every world of a study directory (``gpsfusion study --out DIR``) with the r
    times: the SfM's motion drawn from the fitted model, the GPS's error from the world's
    ``GPSModel`` as simulated (urban-canyon excursions included), and the extended Kalman filter and
    its Rauch-Tung-Striebel smoother of that model (``DriftFilter``) run on them. ``smoother_limit``
-   (offline, the whole drive) and ``filter_limit`` (causal: what an online method can reach at each
-   keyframe) are the ratio of their mean horizontal error at the keyframes to the GPS's own
-   (interpolated at the keyframes, as the "gps" method), per world, the median over the drive's
-   worlds: the metric of the study's ``median / GPS``.
+   (offline, the whole drive), ``lag_limit`` (the fixed-lag smoother of ``lag_keyframes``: what a
+   window method can reach, whose keyframe is final when it leaves its window of k, k - 1 keyframes
+   later) and ``filter_limit`` (causal: what a filter can reach at each keyframe) are the ratio of
+   their mean horizontal error at the keyframes to the GPS's own (interpolated at the keyframes, as
+   the "gps" method), per world, the median over the drive's worlds: the metric of the study's
+   ``median / GPS``.
 
 4. The tails: the share of the 10 s windows' squared shape residual in their worst 5 %, measured
    and for the fitted model (``worst_share``), over the worlds of the fit. The model is Gaussian;
@@ -47,6 +49,7 @@ import pandas as pd
 from scipy.optimize import nnls
 
 from fusion.errors import FusionError
+from fusion.sequence.config import PipelineConfig
 from fusion.sequence.drift_filter import DriftFilter, GPSNoise, SfMDrift
 from fusion.sequence.registration import fit_heading_scale
 from fusion.sequence.run import squared_reprojection_errors
@@ -72,6 +75,10 @@ TAIL_HORIZON, WORST_FRACTION = 10.0, 0.05
 # quick and suburban drives' paths (tests/test_limit.py checks half of BROKEN); an SfM that maps its first 20 s at
 # five times their length is at 48.
 BROKEN = 10.0
+KINDS = ("smoother", "lag", "filter")  # the limits: offline, a window method's (fixed-lag), online (causal)
+# A window method's keyframe is final when it leaves the window, k - 1 keyframes after it was added
+# (the paper's k = 40, the study's): its limit is the fixed-lag smoother's of that lag.
+LAG = PipelineConfig().k - 1
 TAIL = f"shape_{TAIL_HORIZON:.0f}s_worst{100 * WORST_FRACTION:.0f}pc_share"  # limit.csv's columns
 
 
@@ -279,23 +286,49 @@ def broken_worlds(shapes: list[WorldShape], threshold: float = BROKEN) -> list[i
 
 
 # --- the limits ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Estimates:
+    """The model's optimal estimates of the positions (n, m, 2) at the keyframes: ``filtered``
+    (causal: from the data up to each keyframe), ``lagged`` (from the data up to ``lag`` keyframes
+    later, or to the drive's end: what a window method reaches, whose keyframe is final when it leaves
+    a window of lag + 1) and ``smoothed`` (the whole drive); with their covariances (n, m, 2, 2) when
+    asked for."""
+
+    filtered: np.ndarray
+    lagged: np.ndarray | None  # None: no lag asked for
+    smoothed: np.ndarray
+    filtered_P: np.ndarray | None = None
+    lagged_P: np.ndarray | None = None
+    smoothed_P: np.ndarray | None = None
+
+
 def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.ndarray, fixes: np.ndarray,
                noise: GPSNoise, drift: SfMDrift, heading0: np.ndarray, heading_sigma: float = 0.05,
-               scale_sigma: float = 0.05, covariances: bool = False) -> tuple[np.ndarray, ...]:
-    """The filter's and the smoother's positions (n, m, 2) at the keyframes, from the measured
-    motion, the fixes (n, f, 2) at times ``fix_t`` and the heading the map starts with (n,), off the
-    truth by its registration's error; with ``covariances``, also their position covariances
-    (n, m, 2, 2). A fix between two keyframes comes after the fraction of the motion up to its time."""
+               scale_sigma: float = 0.05, lag: int | None = None, covariances: bool = False) -> Estimates:
+    """The filter's, the fixed-lag smoother's (with a ``lag`` in keyframes) and the smoother's
+    positions at the keyframes (``Estimates``), from the measured motion, the fixes (n, f, 2) at times
+    ``fix_t`` and the heading the map starts with (n,), off the truth by its registration's error. A
+    fix between two keyframes comes after the fraction of the motion up to its time. The fixed-lag
+    smoother is the filter's RTS pass back to each keyframe as it leaves the lag, about 50 states: it
+    costs some 15 times the filter."""
     n = len(turns)
     f = DriftFilter(noise, drift, path.t[0], np.repeat(path.xy[:1], n, axis=0), heading0,
                     heading_sigma=heading_sigma, scale_sigma=scale_sigma)
-    marks, filtered, filtered_P = [], [], []
+    marks: list[int] = []
+    filtered, filtered_P, lagged, lagged_P = [], [], {}, {}
+
+    def keyframe() -> None:
+        marks.append(f.mark())
+        filtered.append(f.position)
+        filtered_P.append(f.P[:, :2, :2].copy())
+        if lag is not None and len(marks) > lag:  # keyframe j - lag leaves the window: the smoother back to it alone
+            x, P = f.smooth([marks[-1 - lag]])
+            lagged[len(marks) - 1 - lag], lagged_P[len(marks) - 1 - lag] = x[:, 0, :2], P[:, 0, :2, :2]
+
     i = int(np.searchsorted(fix_t, path.t[0], side="right"))
     for k in np.flatnonzero(fix_t == path.t[0]):  # (a fix before the start is not of the state)
         f.update(fixes[:, k])
-    marks.append(f.mark())
-    filtered.append(f.position)
-    filtered_P.append(f.P[:, :2, :2].copy())
+    keyframe()
     for j in range(1, len(path.t)):
         t0, t1 = path.t[j - 1], path.t[j]
         done = 0.0
@@ -305,13 +338,17 @@ def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.nda
             f.update(fixes[:, i])
             done, i = w, i + 1
         f.predict(t1, turns[:, j - 1] * (1.0 - done), steps[:, j - 1] * (1.0 - done))
-        marks.append(f.mark())
-        filtered.append(f.position)
-        filtered_P.append(f.P[:, :2, :2].copy())
+        keyframe()
     smoothed, smoothed_P = f.smooth(marks)
-    if covariances:
-        return np.stack(filtered, 1), smoothed[:, :, :2], np.stack(filtered_P, 1), smoothed_P[:, :, :2, :2]
-    return np.stack(filtered, 1), smoothed[:, :, :2]
+    smoothed, smoothed_P = smoothed[:, :, :2], smoothed_P[:, :, :2, :2]
+    last = range(len(lagged), len(marks))  # the last window's keyframes: final with the whole drive
+    lagged_xy = None if lag is None else np.stack([lagged[k] for k in range(len(lagged))]
+                                                  + [smoothed[:, k] for k in last], 1)
+    if not covariances:
+        return Estimates(np.stack(filtered, 1), lagged_xy, smoothed)
+    lagged_cov = None if lag is None else np.stack([lagged_P[k] for k in range(len(lagged))]
+                                                   + [smoothed_P[:, k] for k in last], 1)
+    return Estimates(np.stack(filtered, 1), lagged_xy, smoothed, np.stack(filtered_P, 1), lagged_cov, smoothed_P)
 
 
 def gps_draws(model: GPSModel, fix_t: np.ndarray, truth_at_fixes: np.ndarray, rng: np.random.Generator,
@@ -321,31 +358,33 @@ def gps_draws(model: GPSModel, fix_t: np.ndarray, truth_at_fixes: np.ndarray, rn
     return np.stack([truth_at_fixes + model.errors(fix_t, rng)[:, :2] for _ in range(n)])
 
 
-def world_limits(scenario: Scenario, drift: SfMDrift, rng: np.random.Generator, n: int) -> dict:
+def world_limits(scenario: Scenario, drift: SfMDrift, rng: np.random.Generator, n: int, lag: int = LAG) -> dict:
     """A world's limits (``path_limits``) along its true path, at its real fix times, with its GPS model."""
     path = Path2D.of_scenario(scenario)
     fix_t = scenario.gps_t[(scenario.gps_t >= path.t[0] - 1.0) & (scenario.gps_t <= path.t[-1] + 1.0)]
     truth_at_fixes = scenario.groundtruth.position_at(np.clip(fix_t, scenario.groundtruth.t[0],
                                                               scenario.groundtruth.t[-1]))[:, :2]
-    return path_limits(path, fix_t, truth_at_fixes, SimulationConfig.from_dict(scenario.config).gps, drift, rng, n)
+    return path_limits(path, fix_t, truth_at_fixes, SimulationConfig.from_dict(scenario.config).gps, drift, rng, n,
+                       lag)
 
 
 def path_limits(path: Path2D, fix_t: np.ndarray, truth_at_fixes: np.ndarray, model: GPSModel, drift: SfMDrift,
-                rng: np.random.Generator, n: int) -> dict:
-    """The mean horizontal errors at the keyframes (m): the GPS's (interpolated), the filter's and the
-    smoother's, averaged over ``n`` draws of the models; and their ratios to the GPS's."""
+                rng: np.random.Generator, n: int, lag: int = LAG) -> dict:
+    """The mean horizontal errors at the keyframes (m): the GPS's (interpolated), the filter's, the
+    fixed-lag smoother's and the smoother's, averaged over ``n`` draws of the models; and their
+    ratios to the GPS's."""
     noise = GPSNoise(model.tau, model.sigma_markov, model.sigma_white)
     fixes = gps_draws(model, fix_t, truth_at_fixes, rng, n)
     turns, steps = sfm_motion(path, drift, rng, n, scale0=0.05)
     heading0 = path.heading[0] + 0.05 * rng.standard_normal(n)  # the map's heading at the start (registered)
-    filtered, smoothed = run_filter(path, turns, steps, fix_t, fixes, noise, drift, heading0)
+    estimates = run_filter(path, turns, steps, fix_t, fixes, noise, drift, heading0, lag=lag)
     gps = np.stack([np.column_stack([np.interp(path.t, fix_t, fx[:, a]) for a in range(2)]) for fx in fixes])
     m = {name: np.linalg.norm(est - path.xy[None], axis=2).mean(axis=1)
-         for name, est in (("gps", gps), ("filter", filtered), ("smoother", smoothed))}
-    return {"gps_m": float(m["gps"].mean()), "filter_m": float(m["filter"].mean()),
-            "smoother_m": float(m["smoother"].mean()),
-            "filter_ratio": float(np.mean(m["filter"] / m["gps"])),
-            "smoother_ratio": float(np.mean(m["smoother"] / m["gps"]))}
+         for name, est in (("gps", gps), ("filter", estimates.filtered), ("lag", estimates.lagged),
+                           ("smoother", estimates.smoothed))}
+    return {"gps_m": float(m["gps"].mean()),
+            **{f"{name}_m": float(m[name].mean()) for name in KINDS},
+            **{f"{name}_ratio": float(np.mean(m[name] / m["gps"])) for name in KINDS}}
 
 
 # --- the image side --------------------------------------------------------------------------------
@@ -368,7 +407,8 @@ def truth_image(scenario: Scenario, run: Path) -> dict | None:
 
 
 # --- the command -----------------------------------------------------------------------------------
-def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+def limits(study: Path, replicates: int, seed: int, method: str = "sfm",
+           lag: int = LAG) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """(limit.csv, limit_fit.csv, truth_image.csv) of a study directory."""
     runs = sorted((study / "runs").glob(f"*/{method}_k40/trajectory.tum"))
     if not runs:
@@ -407,7 +447,7 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
         modelled_windows = [window_squares(paths[i].t, integrate(paths[i], *sfm_motion(paths[i], drift, tail_rng, 4)),
                                            np.column_stack([paths[i].xy, np.zeros(len(paths[i].t))]), TAIL_HORIZON)
                             for i in kept]
-        world_rows = [world_limits(scenario, drift, rng, replicates) for _, scenario, _ in worlds]
+        world_rows = [world_limits(scenario, drift, rng, replicates, lag) for _, scenario, _ in worlds]
         frame = pd.DataFrame(world_rows)
         rows.append({
             "drive": drive, "worlds": len(worlds), "replicates": replicates,
@@ -419,9 +459,10 @@ def limits(study: Path, replicates: int, seed: int, method: str = "sfm") -> tupl
             "broken_worlds": " ".join(str(worlds[i][0]) for i in broken),
             f"{TAIL}_measured": worst_share(np.concatenate([measured_windows[i] for i in kept])),
             f"{TAIL}_modelled": worst_share(np.concatenate(modelled_windows)),
-            "gps_m": frame.gps_m.mean(), "smoother_m": frame.smoother_m.mean(), "filter_m": frame.filter_m.mean(),
-            "smoother_limit": float(frame.smoother_ratio.median()), "filter_limit": float(frame.filter_ratio.median()),
-            "smoother_limit_mean": float(frame.smoother_ratio.mean()), "filter_limit_mean": float(frame.filter_ratio.mean()),
+            "gps_m": frame.gps_m.mean(), **{f"{kind}_m": frame[f"{kind}_m"].mean() for kind in KINDS},
+            "lag_keyframes": lag,
+            **{f"{kind}_limit": float(frame[f"{kind}_ratio"].median()) for kind in KINDS},
+            **{f"{kind}_limit_mean": float(frame[f"{kind}_ratio"].mean()) for kind in KINDS},
         })
     return pd.DataFrame(rows), pd.DataFrame(fit_rows), pd.DataFrame(images)
 
@@ -431,9 +472,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--study", type=Path, required=True, help="a study directory (gpsfusion study --out)")
     parser.add_argument("--replicates", type=int, default=40, help="draws of the models per world (default 40)")
     parser.add_argument("--seed", type=int, default=2011, help="seed of the draws")
+    parser.add_argument("--lag", type=int, default=LAG,
+                        help=f"keyframes after which a window method's keyframe is final (default {LAG}: k = 40)")
     args = parser.parse_args(argv)
     program.start()
-    table, fit, images = limits(args.study, args.replicates, args.seed)
+    table, fit, images = limits(args.study, args.replicates, args.seed, lag=args.lag)
     table.to_csv(args.study / "limit.csv", index=False, float_format="%.6g")
     fit.to_csv(args.study / "limit_fit.csv", index=False, float_format="%.6g")
     written = [args.study / "limit.csv", args.study / "limit_fit.csv"]
@@ -443,7 +486,8 @@ def main(argv: list[str] | None = None) -> None:
     for row in table.itertuples():
         print(f"{row.drive}: SfM drift per sqrt(m) heading {row.heading_rw_rad_per_sqrt_m:.2e} rad, scale "
               f"{row.scale_rw_per_sqrt_m:.2e}, position {row.position_rw_m_per_sqrt_m:.2e} m; limits (median over "
-              f"{row.worlds} worlds, x the GPS's error): smoother {row.smoother_limit:.3f}, filter {row.filter_limit:.3f}; "
+              f"{row.worlds} worlds, x the GPS's error): smoother {row.smoother_limit:.3f}, lag {row.lag_keyframes} "
+              f"keyframes {row.lag_limit:.3f}, filter {row.filter_limit:.3f}; "
               f"the worst 5 % of 10 s windows hold {getattr(row, TAIL + '_measured'):.0%} of the SfM's squared shape "
               f"error ({getattr(row, TAIL + '_modelled'):.0%} for the model)"
               + (f"; worlds whose SfM broke (not of the model): {row.broken_worlds}" if row.broken_worlds else ""))

@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .runner import FUSION_METHODS, atomic_write
+from fusion import InputError
+
+from .runner import FUSION_METHODS, RunSpec, atomic_write, method
 from .study import run_seconds
 
 
@@ -85,23 +87,45 @@ def difference_plot(path: Path, paired: pd.DataFrame, drives: list[str], k: int)
     plt.close(fig)
 
 
+def limit_kind(label: str, k: int) -> str | None:
+    """Which of its drive's limits a study method is measured against (``benchmarks.limit``): "smoother"
+    for an offline estimate (a final pass over the whole map, iSAM2 over the whole drive), "filter" for
+    a causal one (the EKF's estimate at each keyframe), "lag" for a window method, whose keyframe is
+    final when it leaves its window of k (k - 1 keyframes later); None for the GPS itself and the SfM.
+    A plug-in is measured against the smoother limit, the lowest of the three."""
+    try:
+        spec = RunSpec.from_label(label, k=k)
+    except InputError:  # a plug-in that no longer loads: what it did is not known
+        return "smoother"
+    if spec.method in ("gps", "sfm"):
+        return None
+    if method(spec.method).roles is None or spec.config.final != "none" or spec.method == "isam2":
+        return "smoother"
+    return "filter" if spec.method == "ekf" else "lag"
+
+
 def limits_section(out: Path, summary: pd.DataFrame) -> list[str]:
     """Each drive's limits (``benchmarks.limit``: limit.csv, limit_fit.csv in the study directory) and
-    every method's median ratio beside them; a method whose ratio's CI lies wholly below the
-    smoother limit is flagged: the model of the limit is wrong there."""
+    every method's median ratio beside them and beside the limit of its kind (``limit_kind``); a method
+    whose ratio's CI lies wholly below that limit is flagged: the model of the limit is wrong there."""
     path = out / "limit.csv"
     if not path.exists():
         return []
     limit = pd.read_csv(path, dtype={"broken_worlds": str}).set_index("drive")
+    lag = int(limit.lag_keyframes.iloc[0]) if "lag_keyframes" in limit else None  # (a limit.csv of before the lag)
+    kinds = [kind for kind in ("smoother", "lag", "filter") if f"{kind}_limit" in limit]
     parts = ["## The limits of this camera and this GPS", "",
              "`python -m benchmarks.limit --study DIR`: the SfM's error model (random walks per sqrt(m) of its "
              "heading and scale, a white position term) fitted to the SfM-alone runs' shape residuals (but those of "
              "a world whose SfM broke, listed), and by "
              "Monte Carlo of that model and of each world's GPS model the ratio to the GPS's error that the "
-             "optimal smoother (offline) and filter (online) reach (median over the drive's worlds).", "",
+             "optimal smoother (offline), fixed-lag smoother (a window method's keyframe is final when it leaves "
+             "its window" + (f", {lag} keyframes later" if lag is not None else "") + ") and filter (causal) "
+             "reach (median over the drive's worlds).", "",
              markdown_table(limit.reset_index()[["drive", "worlds", "broken_worlds", "heading_rw_rad_per_sqrt_m",
-                                                 "scale_rw_per_sqrt_m", "position_rw_m_per_sqrt_m", "smoother_limit",
-                                                 "filter_limit"]].fillna({"broken_worlds": ""})), ""]
+                                                 "scale_rw_per_sqrt_m", "position_rw_m_per_sqrt_m",
+                                                 *(f"{kind}_limit" for kind in kinds)]].fillna({"broken_worlds": ""})),
+             ""]
     fit = out / "limit_fit.csv"
     if fit.exists():
         table = pd.read_csv(fit)
@@ -110,12 +134,19 @@ def limits_section(out: Path, summary: pd.DataFrame) -> list[str]:
         parts += ["The fit: the SfM's shape RMS (m) after the best horizontal similarity per window, measured "
                   "and modelled:", "", markdown_table(wide.reset_index()), ""]
     rows = summary[summary.drive.isin(limit.index) & (summary.method != "sfm")].copy()
-    rows["smoother_limit"] = rows.drive.map(limit.smoother_limit)
-    rows["filter_limit"] = rows.drive.map(limit.filter_limit)
-    rows["below the limit"] = np.where(rows.ci_high_ratio < rows.smoother_limit, "yes: the model is wrong here", "")
-    parts += ["Each method's median m_gt / GPS beside its drive's limits (the CI: of the mean ratio):", "",
+    for kind in kinds:
+        rows[f"{kind}_limit"] = rows.drive.map(limit[f"{kind}_limit"])
+    rows["kind"] = [limit_kind(label, k) for label, k in zip(rows.method, rows.k)]
+    # a window of another k than the limit's lag: measured against the smoother limit, the lowest
+    rows.loc[(rows["kind"] == "lag") & ((rows.k - 1 != lag) | ("lag_limit" not in rows)), "kind"] = "smoother"
+    rows["its_limit"] = [row[f"{kind}_limit"] if kind in kinds else np.nan for kind, (_, row) in
+                         zip(rows["kind"], rows.iterrows())]
+    rows["below its limit"] = np.where(rows.ci_high_ratio < rows.its_limit, "yes: the model is wrong here", "")
+    parts += ["Each method's median m_gt / GPS beside its drive's limits and the limit of its kind (the CI: of the "
+              "mean ratio):", "",
               markdown_table(rows[["drive", "method", "k", "median_ratio", "ci_low_ratio", "ci_high_ratio",
-                                   "smoother_limit", "filter_limit", "below the limit"]]), ""]
+                                   *(f"{kind}_limit" for kind in kinds), "kind", "its_limit",
+                                   "below its limit"]].fillna({"kind": ""})), ""]
     return parts
 
 

@@ -30,11 +30,12 @@ def expected_norm(covariance: np.ndarray) -> np.ndarray:
     return np.sqrt(np.pi / 2) * np.trapezoid(radius, angle, axis=-1) / (np.pi / 2)
 
 
-@pytest.mark.parametrize("smoother", [False, True], ids=["filter", "smoother"])
-def test_the_filter_and_the_smoother_reach_their_predicted_error_on_their_own_model(smoother):
+@pytest.mark.parametrize("kind", ["filtered", pytest.param("lagged", marks=pytest.mark.slow), "smoothed"])
+def test_the_filter_and_the_smoothers_reach_their_predicted_error_on_their_own_model(kind):
     """Errors drawn from the models (the SfM's drift, the GPS's Gauss-Markov bias and white noise, no
     excursions): the mean error at the keyframes over 300 draws is within 2 % of what the
-    covariances predict; the filter's is below the GPS's, the smoother's below 0.9 of it."""
+    covariances predict; the filter's is below the GPS's, the fixed-lag (8 s) smoother's and the
+    smoother's below 0.9 of it."""
     path, noise, drift = city_path(), GPSNoise(30.0, 3.2, 1.0), SfMDrift(0.002, 0.004, 0.0)
     rng = np.random.default_rng(1)
     n = 300
@@ -45,16 +46,41 @@ def test_the_filter_and_the_smoother_reach_their_predicted_error_on_their_own_mo
     fixes = gps_draws(model, fix_t, truth_at_fixes, rng, n)
     turns, steps = sfm_motion(path, drift, rng, n, scale0=0.05)
     heading0 = path.heading[0] + 0.05 * rng.standard_normal(n)
-    filtered, smoothed = run_filter(path, turns, steps, fix_t, fixes, noise, drift, heading0)
-    estimate = smoothed if smoother else filtered
+    lag = 40 if kind == "lagged" else None
+    estimate = getattr(run_filter(path, turns, steps, fix_t, fixes, noise, drift, heading0, lag=lag), kind)
     measured = np.linalg.norm(estimate - path.xy[None], axis=2).mean()
     # the error the covariances predict: the same filter on the noise-free motion and fixes
-    _, _, P_filtered, P_smoothed = run_filter(path, path.turns[None], path.steps[None], fix_t, truth_at_fixes[None],
-                                              noise, drift, path.heading[:1], covariances=True)
-    predicted = expected_norm((P_smoothed if smoother else P_filtered)[0]).mean()
+    exact = run_filter(path, path.turns[None], path.steps[None], fix_t, truth_at_fixes[None], noise, drift,
+                       path.heading[:1], lag=lag, covariances=True)
+    predicted = expected_norm(getattr(exact, f"{kind}_P")[0]).mean()
     assert measured == pytest.approx(predicted, rel=0.02)
     gps = np.linalg.norm(fixes - truth_at_fixes[None], axis=2).mean()
-    assert measured < (0.9 if smoother else 1.0) * gps
+    assert measured < (1.0 if kind == "filtered" else 0.9) * gps
+
+
+def test_the_fixed_lag_smoother_runs_from_the_filter_to_the_smoother():
+    """The lagged estimate of lag 0 is the filter's, of a lag as long as the drive the smoother's
+    (to 1e-9 m); in between its covariance lies between theirs at every keyframe (traces, 1e-9)
+    and shrinks as the lag grows."""
+    path, noise, drift = city_path(seconds=60.0), GPSNoise(30.0, 3.2, 1.0), SfMDrift(0.002, 0.004, 0.001)
+    rng = np.random.default_rng(3)
+    fix_t = np.arange(0.0, path.t[-1], 1.0)
+    truth_at_fixes = np.column_stack([np.interp(fix_t, path.t, path.xy[:, a]) for a in range(2)])
+    fixes = gps_draws(GPSModel(tau=30.0, sigma_markov=3.2, sigma_white=1.0), fix_t, truth_at_fixes, rng, 3)
+    turns, steps = sfm_motion(path, drift, rng, 3, scale0=0.05)
+    heading0 = path.heading[0] + 0.05 * rng.standard_normal(3)
+
+    def run(lag: int):
+        return run_filter(path, turns, steps, fix_t, fixes, noise, drift, heading0, lag=lag, covariances=True)
+
+    at0, whole = run(0), run(len(path.t))
+    np.testing.assert_allclose(at0.lagged, at0.filtered, atol=1e-9)
+    np.testing.assert_allclose(whole.lagged, whole.smoothed, atol=1e-9)
+    traces = [np.trace(run(lag).lagged_P, axis1=2, axis2=3) for lag in (0, 5, 20, 80, len(path.t))]
+    assert np.all(np.diff(np.stack(traces), axis=0) <= 1e-9)
+    assert np.all(traces[0] - np.trace(at0.filtered_P, axis1=2, axis2=3) <= 1e-9)
+    assert np.all(np.trace(at0.smoothed_P, axis1=2, axis2=3) - traces[-1] <= 1e-9)
+    assert np.mean(traces[2]) < 0.9 * np.mean(traces[0])  # 4 s of lag already tells the bias apart
 
 
 def test_the_fit_recovers_the_drift_it_was_given():
@@ -135,8 +161,8 @@ def test_the_pipelines_filter_is_the_limits_filter():
     model = GPSModel(tau=noise.tau, sigma_markov=noise.sigma_markov, sigma_white=noise.sigma_white)
     fixes = gps_draws(model, fix_t, truth_at_fixes, rng, 2)
     turns, steps = sfm_motion(path, drift, rng, 2, scale0=0.05)
-    filtered, smoothed = run_filter(path, turns, steps, fix_t, fixes, noise, drift, path.heading[:1].repeat(2),
-                                    heading_sigma=0.1, scale_sigma=0.1)  # MotionAndGPS's start (DriftFilter's)
+    estimates = run_filter(path, turns, steps, fix_t, fixes, noise, drift, path.heading[:1].repeat(2),
+                           heading_sigma=0.1, scale_sigma=0.1)  # MotionAndGPS's start (DriftFilter's)
     mapped = integrate(path, turns, steps)
     heading = path.heading[0] + np.concatenate([np.zeros((2, 1)), np.cumsum(turns, axis=1)], axis=1)
     for n in range(2):
@@ -151,9 +177,9 @@ def test_the_pipelines_filter_is_the_limits_filter():
             motion.keyframe(j, path.t[j], (R[j - 1], mapped[n, j - 1]), (R[j], mapped[n, j]),
                             received[bounds[j - 1]:bounds[j]])
         online = motion.positions()
-        np.testing.assert_allclose(np.array([online[j] for j in range(len(path.t))]), filtered[n], atol=1e-9)
+        np.testing.assert_allclose(np.array([online[j] for j in range(len(path.t))]), estimates.filtered[n], atol=1e-9)
         offline = motion.smoothed()
-        np.testing.assert_allclose(np.array([offline[j] for j in range(len(path.t))]), smoothed[n], atol=1e-9)
+        np.testing.assert_allclose(np.array([offline[j] for j in range(len(path.t))]), estimates.smoothed[n], atol=1e-9)
 
 
 def test_the_smoother_given_positions_is_the_gaussian_conditional_of_the_whole_drive():

@@ -394,3 +394,30 @@ def test_the_online_run_a_final_pass_writes_is_that_run(tiny_study, tmp_path):
     study(both, replace(config, methods=("iba", "iba+global"), k=(20,), seeds=1), jobs=1, dask_scheduler=None,
           report=lines.append)
     assert any("0 to go" in line for line in lines)
+
+
+def test_each_method_is_measured_against_the_limit_of_its_kind(tmp_path):
+    """The report's limits section: an offline pass and iSAM2 against the smoother limit, a window
+    method against the fixed-lag one (at the limit's lag, k - 1), the EKF against the filter's; a CI
+    wholly below the method's own limit is flagged, one below only a lower limit is not."""
+    import pandas as pd
+
+    from benchmarks.study_report import limit_kind, limits_section
+
+    assert [limit_kind(label, 40) for label in ("gps", "sfm", "iba", "iba+markov", "iba+markov+global+statistical",
+                                                "isam2", "isam2-window+markov", "ekf+markov")] == \
+        [None, None, "lag", "lag", "smoother", "smoother", "lag", "filter"]
+    pd.DataFrame([{"drive": "quick", "worlds": 10, "broken_worlds": "", "heading_rw_rad_per_sqrt_m": 1e-3,
+                   "scale_rw_per_sqrt_m": 1e-2, "position_rw_m_per_sqrt_m": 0.0, "lag_keyframes": 39,
+                   "smoother_limit": 0.80, "lag_limit": 0.85, "filter_limit": 0.90}]).to_csv(tmp_path / "limit.csv")
+    summary = pd.DataFrame([{"drive": "quick", "method": m, "k": k, "median_ratio": high - 0.05,
+                             "ci_low_ratio": high - 0.1, "ci_high_ratio": high}
+                            for m, k, high in [("iba+markov", 40, 0.84), ("iba+markov+global+statistical", 40, 0.84),
+                                               ("ekf", 40, 0.89), ("iba", 30, 0.84)]])
+    lines = "\n".join(limits_section(tmp_path, summary)).splitlines()
+    table = [line.split(" | ") for line in lines if line.startswith("| quick | ")]
+    flagged = {(cells[1], cells[2]): cells[-1].rstrip(" |") for cells in table[1:]}
+    assert flagged == {("iba+markov", "40"): "yes: the model is wrong here",  # 0.84 < its lag limit 0.85
+                       ("iba+markov+global+statistical", "40"): "",  # above the smoother limit
+                       ("ekf", "40"): "yes: the model is wrong here",  # 0.89 < the filter limit 0.90
+                       ("iba", "30"): ""}  # another lag than the limit's: the smoother limit
