@@ -216,7 +216,7 @@ def readme_limits(reference: Path = REFERENCE) -> str:
     walks per metre driven of its heading and log-scale, a white position error per metre; the worlds
     whose SfM broke, left out of the fit), its fit (shape RMS after a horizontal similarity, measured /
     modelled), its tails (the share of the squared shape error in the worst 5 % of 10 s windows,
-    measured / modelled) and the two limits."""
+    measured / modelled) and the limits: offline, a window method's (fixed-lag), causal."""
     limit = pd.read_csv(reference / LIMIT / "limit.csv", dtype={"broken_worlds": str})
     fit = {s: [f"{m:.2f} / {d:.2f}" if np.isfinite(m) else "" for m, d in
                zip(limit[f"shape_rms_{s}s_measured"], limit[f"shape_rms_{s}s_modelled"])] for s in (10, 30, 60, 120)}
@@ -227,7 +227,9 @@ def readme_limits(reference: Path = REFERENCE) -> str:
         **{f"shape {s} s (m)": v for s, v in fit.items()},
         "worst 5 % of 10 s windows": [f"{m:.0%} / {d:.0%}" for m, d in zip(limit[f"{TAIL}_measured"],
                                                                         limit[f"{TAIL}_modelled"])],
-        "smoother limit": limit.smoother_limit, "filter limit": limit.filter_limit}))
+        "smoother limit": limit.smoother_limit,
+        **({f"lag limit ({int(limit.lag_keyframes.iloc[0])} kf)": limit.lag_limit} if "lag_limit" in limit else {}),
+        "filter limit": limit.filter_limit}))
 
 
 def with_readme_block(readme: str, name: str, text: str) -> str:
