@@ -184,6 +184,68 @@ def study(folder: Path, title: str, command: str) -> list[str]:
     return parts
 
 
+# --- what the full study costs ---------------------------------------------------------------------
+FULL_STUDY_JOBS = 2
+
+
+def run_cost(reference: Path = REFERENCE) -> tuple[pd.DataFrame, dict]:
+    """Each default method's run time per keyframe (the runs' ``wall_s`` over their keyframes) in the
+    two limit references, by drive; and the full default study's run time (s) estimated from them:
+    every drive's keyframes (its SfM runs') times each method's rate there. Where a method did not run
+    on a drive, its rate on the drives it ran on times the drive's factor: the median, over the
+    methods that ran on both, of their rate there over theirs on the others (iSAM2 over the whole map
+    slows as the map grows: for it, a lower bound). Replicates included; an online variant whose
+    offline run also runs costs nothing (that run writes it, ``benchmarks.study.run_seconds``)."""
+    from .runner import RunSpec
+    from .study import load_study_config
+
+    rows = pd.concat([pd.read_csv(reference / name / "study.csv") for name in (LIMIT, LIMIT_LONG)])
+    config = load_study_config(None, False, None, None, None, None)
+    k = config.k[0]
+    specs = {label: RunSpec.from_label(label, k=k) for label in config.methods}
+    twins = {spec.online().label for spec in specs.values() if spec.config.final != "none"} & set(specs)
+    keyframes = rows[rows.method == "sfm"].groupby("drive").keyframes.sum()
+    measured = rows[(rows.k == k) & rows.method.isin(config.methods) & (rows.method != "gps")]
+    sums = measured.groupby(["method", "drive"])[["wall_s", "keyframes"]].sum()
+    rate = (sums.wall_s / sums.keyframes).unstack("drive").reindex(columns=list(config.drives))
+    everywhere = rate.dropna().index  # the methods that ran on every drive: the drives' factors
+    base = rate.loc[everywhere].median(axis=1)
+    factor = rate.loc[everywhere].div(base, axis=0).median()
+    estimated = rate.copy()
+    for label in rate.index:
+        ran = rate.loc[label].notna()
+        level = (rate.loc[label, ran] / factor[ran]).median()
+        estimated.loc[label, ~ran] = level * factor[~ran]
+    seconds = {}
+    for label in config.methods:
+        if label in twins or label not in estimated.index:  # (the GPS costs nothing)
+            seconds[label] = 0.0
+            continue
+        per_world = estimated.loc[label] * keyframes[list(config.drives)] / config.seeds
+        copies = config.seeds + config.replicates * (label in config.replicate_methods)
+        seconds[label] = float((per_world * copies).sum())
+    table = rate.reindex(list(config.methods)).reset_index()
+    table.insert(1, "in its offline run", [label in twins for label in table.method])
+    table["full study (h of runs, estimated)"] = [seconds[m] / 3600 for m in table.method]
+    return table, seconds
+
+
+def readme_cost(reference: Path = REFERENCE) -> str:
+    """The README's sentence on the full study's wall time, from ``run_cost``."""
+    _, seconds = run_cost(reference)
+    hours = sum(seconds.values()) / FULL_STUDY_JOBS / 3600
+    slow = sorted(seconds, key=seconds.get, reverse=True)
+    isam2 = [m for m in seconds if m.startswith("isam2")]
+    markov = [m for m in seconds if "markov" in m and not m.startswith(("isam2", "ekf"))]
+    without = lambda dropped: sum(v for m, v in seconds.items() if m not in dropped) / FULL_STUDY_JOBS / 3600  # noqa: E731
+    return (f"At the run times of the two limit references, the full default study needs about {hours:.1f} h "
+            f"on {FULL_STUDY_JOBS} cores (`--jobs {FULL_STUDY_JOBS}`; the iSAM2 baselines' share, from the short "
+            f"drives, is a lower bound: iSAM2 slows as its map grows). Its costliest runs are "
+            f"{', '.join(slow[:3])}. Without the {len(isam2)} iSAM2 baselines it needs about "
+            f"{without(isam2):.1f} h, without the markov fusions too {without(isam2 + markov):.1f} h "
+            f"([docs/results.md](docs/results.md): each method's run time per keyframe and drive).")
+
+
 # --- the page --------------------------------------------------------------------------------------
 def results_page(reference: Path = REFERENCE) -> str:
     parts = ["# Results", "",
@@ -200,6 +262,14 @@ def results_page(reference: Path = REFERENCE) -> str:
     if (reference / "full" / "faults.csv").exists():
         parts += faults(reference / "full" / "faults.csv")
     parts += ["## Studies", ""]
+    if all((reference / name / "study.csv").exists() for name in (LIMIT, LIMIT_LONG)):
+        table, _ = run_cost(reference)
+        parts += ["### What the full study costs", "",
+                  "Seconds of run time per keyframe, per method and drive, in the two limit references (the runs' "
+                  "`wall_s` over their keyframes; one core per run), and the full default study's hours of runs "
+                  "estimated from them (`benchmarks.results.run_cost`: where a method did not run on a drive, its "
+                  "rate times the drive's factor). " + readme_cost(reference).split(". Its")[0] + ".", "",
+                  markdown(table), ""]
     for name, title, command in STUDIES:
         if (reference / name / "summary.csv").exists():
             parts += study(reference / name, title, command)
@@ -244,8 +314,9 @@ def with_readme_block(readme: str, name: str, text: str) -> str:
 
 def readme(text: str, reference: Path = REFERENCE) -> str:
     """The README with its generated tables current."""
-    return with_readme_block(with_readme_block(text, "results", readme_table(reference)), "limits",
-                             readme_limits(reference))
+    for name, block in (("results", readme_table), ("limits", readme_limits), ("cost", readme_cost)):
+        text = with_readme_block(text, name, block(reference))
+    return text
 
 
 def main(argv: list[str] | None = None) -> int:
