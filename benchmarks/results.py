@@ -124,12 +124,15 @@ def faults(path: Path) -> list[str]:
 
 # --- the studies -----------------------------------------------------------------------------------
 def study_summary(summary: pd.DataFrame) -> pd.DataFrame:
-    """The summary's headline columns: mean m_gt with its CI, the median ratio to the GPS with its CI."""
+    """The summary's headline columns: mean m_gt with its CI, the median ratio to the GPS (with the
+    median's CI in the studies that have it)."""
     out = pd.DataFrame({
         "drive": summary.drive, "method": summary.method, "k": summary.k, "n": summary.n,
         "mean m_gt [95 % CI]": [_ci(m, lo, hi) for m, lo, hi in
                                 zip(summary.mean_m_gt, summary.ci_low_m_gt, summary.ci_high_m_gt)],
-        "median / GPS": summary.median_ratio,
+        "median / GPS": summary.median_ratio if "ci_low_median_ratio" not in summary else  # (studies since)
+        [_ci(m, lo, hi, 3) for m, lo, hi in zip(summary.median_ratio, summary.ci_low_median_ratio,
+                                                summary.ci_high_median_ratio)],
         "failures": summary.failure_rate,
         "m_gps": summary.mean_m_gps,
         "image ratio": summary.mean_image_ratio,

@@ -427,6 +427,17 @@ def bootstrap_mean_ci(values: np.ndarray, seed: int, resamples: int = 9999) -> t
     return float(low), float(high)
 
 
+def median_ci(values: np.ndarray) -> tuple[float, float]:
+    """The distribution-free 95 % CI of the median (order statistics, ``scipy.stats.quantile_test``):
+    for 10 worlds, the 2nd and 9th smallest; NaN when there are too few values for that confidence."""
+    values = np.asarray(values, float)
+    values = values[np.isfinite(values)]
+    if len(values) < 2:
+        return (np.nan, np.nan)
+    ci = stats.quantile_test(values, q=float(np.median(values)), p=0.5).confidence_interval(CONFIDENCE)
+    return float(ci.low), float(ci.high)
+
+
 def _seed(*parts) -> int:
     """A stable seed per statistic, so that every CI is reproducible on its own."""
     return int.from_bytes(hashlib.sha256(repr(parts).encode()).digest()[:4], "little")
@@ -438,12 +449,14 @@ def summary_table(rows: pd.DataFrame, resamples: int) -> pd.DataFrame:
         m, ratio = group["m_gt"].to_numpy(float), group["gt_ratio_to_gps"].to_numpy(float)
         ci_m = bootstrap_mean_ci(m, _seed("m", drive, method, k), resamples)
         ci_r = bootstrap_mean_ci(ratio, _seed("r", drive, method, k), resamples)
+        ci_median = median_ci(ratio)
         q1, q3 = np.nanpercentile(m, [25, 75]) if np.isfinite(m).any() else (np.nan, np.nan)
         out.append({
             "drive": drive, "method": method, "k": k, "n": len(group),
             "median_m_gt": np.nanmedian(m), "iqr_m_gt": q3 - q1, "mean_m_gt": np.nanmean(m),
             "ci_low_m_gt": ci_m[0], "ci_high_m_gt": ci_m[1],
-            "median_ratio": pd.Series(ratio).median(), "ci_low_ratio": ci_r[0], "ci_high_ratio": ci_r[1],
+            "median_ratio": pd.Series(ratio).median(), "ci_low_median_ratio": ci_median[0],
+            "ci_high_median_ratio": ci_median[1], "ci_low_ratio": ci_r[0], "ci_high_ratio": ci_r[1],
             "failure_rate": float(group["diverged"].mean()),
             "mean_m_gps": group["m_gps"].mean(), "mean_image_ratio": group["image_ratio"].mean(),
             "mean_image_ratio_window": group["image_ratio_window"].mean(),

@@ -141,10 +141,12 @@ def limits_section(out: Path, summary: pd.DataFrame) -> list[str]:
     rows.loc[(rows["kind"] == "lag") & ((rows.k - 1 != lag) | ("lag_limit" not in rows)), "kind"] = "smoother"
     rows["its_limit"] = [row[f"{kind}_limit"] if kind in kinds else np.nan for kind, (_, row) in
                          zip(rows["kind"], rows.iterrows())]
-    rows["below its limit"] = np.where(rows.ci_high_ratio < rows.its_limit, "yes: the model is wrong here", "")
+    of_median = "ci_high_median_ratio" in rows  # the median's CI (studies since), else the mean's
+    low, high = ("ci_low_median_ratio", "ci_high_median_ratio") if of_median else ("ci_low_ratio", "ci_high_ratio")
+    rows["below its limit"] = np.where(rows[high] < rows.its_limit, "yes: the model is wrong here", "")
     parts += ["Each method's median m_gt / GPS beside its drive's limits and the limit of its kind (the CI: of the "
-              "mean ratio):", "",
-              markdown_table(rows[["drive", "method", "k", "median_ratio", "ci_low_ratio", "ci_high_ratio",
+              f"{'median' if of_median else 'mean'} ratio):", "",
+              markdown_table(rows[["drive", "method", "k", "median_ratio", low, high,
                                    *(f"{kind}_limit" for kind in kinds), "kind", "its_limit",
                                    "below its limit"]].fillna({"kind": ""})), ""]
     return parts
@@ -156,8 +158,10 @@ def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame
     k1 = config.k[0]
     box_plots(out / "boxplots.png", rows, drives)
     difference_plot(out / "differences.png", paired, drives + ["all"], k1)
+    median_ci = [c for c in ("ci_low_median_ratio", "ci_high_median_ratio") if c in summary]  # (studies since)
     cols = ["method", "k", "n", "median_m_gt", "iqr_m_gt", "mean_m_gt", "ci_low_m_gt", "ci_high_m_gt",
-            "median_ratio", "ci_low_ratio", "ci_high_ratio", "failure_rate", "mean_m_gps", "mean_image_ratio"]
+            "median_ratio", *median_ci, "ci_low_ratio", "ci_high_ratio", "failure_rate", "mean_m_gps",
+            "mean_image_ratio"]
     parts = [
         "# Study: every method on many worlds", "",
         f"{len(rows)} runs: drives {', '.join(drives)}; seeds 1-{config.seeds} per drive; "
@@ -166,7 +170,9 @@ def report_markdown(out: Path, config, rows: pd.DataFrame, summary: pd.DataFrame
         f"took {run_seconds(config, rows):.0f} s in all (a resumed study's wall time counts only what it ran; an "
         "online variant is its offline run's estimate before the final pass, its time counted there).", "",
         "m_gt: mean location error against ground truth (m) of a run; ratio: m_gt over the GPS's m_gt in "
-        "the same world; CIs: 95 % bootstrap (BCa) of the mean over worlds; failure: a map reset or a "
+        "the same world; CIs: 95 % bootstrap (BCa) of the mean over worlds, and (ci_*_median_ratio) the "
+        "distribution-free 95 % CI of the median ratio (order statistics: for 10 worlds the 2nd and 9th "
+        "smallest; blank for fewer than 6 worlds); failure: a map reset or a "
         "maximum error above 30 m (counted, never dropped); image ratio: the RMS reprojection error of the "
         "final poses and points over the SfM's observations, over the SfM's (Table 2 for every method).", "",
     ]

@@ -421,3 +421,17 @@ def test_each_method_is_measured_against_the_limit_of_its_kind(tmp_path):
                        ("iba+markov+global+statistical", "40"): "",  # above the smoother limit
                        ("ekf", "40"): "yes: the model is wrong here",  # 0.89 < the filter limit 0.90
                        ("iba", "30"): ""}  # another lag than the limit's: the smoother limit
+
+
+def test_the_median_ci_is_distribution_free_and_covers_the_median():
+    """The median's CI (``median_ci``): for 10 worlds the 2nd and 9th smallest values, whatever they
+    are; none below 6; over 2000 samples of 10 from a skewed distribution it covers the true median
+    at least 95 % of the time (97.9 % by the binomial law)."""
+    from benchmarks.study import median_ci
+
+    rng = np.random.default_rng(5)
+    values = rng.lognormal(size=10)
+    assert median_ci(values) == tuple(np.sort(values)[[1, 8]])
+    assert all(np.isnan(median_ci(values[:5])))
+    covered = [low <= 1.0 <= high for low, high in (median_ci(rng.lognormal(size=10)) for _ in range(2000))]
+    assert np.mean(covered) >= 0.95
