@@ -16,6 +16,7 @@ changing one component leaves the others' draws as they were.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -246,7 +247,9 @@ def route_trajectory(config: SimulationConfig, rng: np.random.Generator) -> Traj
 def _smooth_noise(rng, n: int, rate: float, sigma: float) -> np.ndarray:
     """Two channels of low-pass (about 1 s) Gaussian noise of std sigma."""
     raw = rng.standard_normal((n + 200, 2))
-    kernel = np.exp(-0.5 * (np.arange(-100, 101) / (0.5 * rate)) ** 2)
+    # math.exp, not np.exp: numpy's vectorised exp differs in the last bits by CPU (AVX-512 or not),
+    # and a world must be the same bytes on every machine
+    kernel = np.array([math.exp(-0.5 * (i / (0.5 * rate)) ** 2) for i in range(-100, 101)])
     smooth = np.stack([np.convolve(raw[:, i], kernel, mode="same") for i in range(2)], 1)[100:-100]
     return sigma * smooth / max(smooth.std(), 1e-12)
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from benchmarks.cli import main
+from benchmarks.reproduce import REFERENCE
 from benchmarks.study import (StudyConfig, bootstrap_mean_ci, load_study_config, paired_statistics, study)
 
 
@@ -435,3 +436,22 @@ def test_the_median_ci_is_distribution_free_and_covers_the_median():
     assert all(np.isnan(median_ci(values[:5])))
     covered = [low <= 1.0 <= high for low, high in (median_ci(rng.lognormal(size=10)) for _ in range(2000))]
     assert np.mean(covered) >= 0.95
+
+
+@pytest.mark.parametrize("drive", ["quick", "kitti07-30s"])
+def test_a_simulated_world_is_the_same_bytes_on_every_machine(drive, tmp_path):
+    """A world is its seed's, bit for bit, whatever the CPU: its measurements hash to the value the
+    committed quick study recorded (on another machine). numpy's vectorised exp and sin differ in
+    the last bits between CPUs with and without AVX-512; a drive simulated through them was another
+    world on each (docs/conventions.md)."""
+    import pandas as pd
+
+    from benchmarks.runner import measurements_hash
+    from benchmarks.study import load_study_config, simulate_world
+    from fusion.sequence.scenario import read_scenario
+
+    reference = pd.read_csv(REFERENCE / "study_quick" / "study.csv")
+    recorded = reference[(reference.drive == drive) & (reference.seed == 1)].measurements_hash.unique()
+    config = load_study_config(None, True, None, None, None, None)
+    world = simulate_world(vars(config.drive[drive]), 1, str(tmp_path / drive), None)
+    assert list(recorded) == [measurements_hash(read_scenario(world))]
