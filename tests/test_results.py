@@ -28,9 +28,9 @@ def test_the_readme_table_is_table_1_of_the_full_drive_beside_the_paper():
 
 def test_the_readme_limits_are_the_limit_study_per_drive():
     table = results.readme_limits().splitlines()
-    assert table[0].startswith("| drive |") and table[0].endswith("| smoother limit | filter limit |")
+    assert table[0].startswith("| drive |") and table[0].endswith("| smoother limit | lag limit (39 kf) | filter limit |")
     rows = [line.strip("|").split("|") for line in table[2:]]
     assert {r[0].strip() for r in rows} >= {"paper", "quick", "kitti00", "kitti07", "suburban"}
-    for r in rows:  # the offline limit below the online one, both ratios to the GPS's own error
-        smoother, filter_ = float(r[-2]), float(r[-1])
-        assert 0.3 < smoother < filter_ < 1.2, r
+    for r in rows:  # offline below a window's below causal, all ratios to the GPS's own error
+        smoother, lag, filter_ = float(r[-3]), float(r[-2]), float(r[-1])
+        assert 0.3 < smoother < lag < filter_ < 1.2, r
