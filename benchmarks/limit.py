@@ -315,7 +315,7 @@ def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.nda
     f = DriftFilter(noise, drift, path.t[0], np.repeat(path.xy[:1], n, axis=0), heading0,
                     heading_sigma=heading_sigma, scale_sigma=scale_sigma)
     marks: list[int] = []
-    filtered, filtered_P, lagged, lagged_P = [], [], {}, {}
+    filtered, filtered_P, lagged, lagged_P = [], [], [], []
 
     def keyframe() -> None:
         marks.append(f.mark())
@@ -323,7 +323,8 @@ def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.nda
         filtered_P.append(f.P[:, :2, :2].copy())
         if lag is not None and len(marks) > lag:  # keyframe j - lag leaves the window: the smoother back to it alone
             x, P = f.smooth([marks[-1 - lag]])
-            lagged[len(marks) - 1 - lag], lagged_P[len(marks) - 1 - lag] = x[:, 0, :2], P[:, 0, :2, :2]
+            lagged.append(x[:, 0, :2])
+            lagged_P.append(P[:, 0, :2, :2])
 
     i = int(np.searchsorted(fix_t, path.t[0], side="right"))
     for k in np.flatnonzero(fix_t == path.t[0]):  # (a fix before the start is not of the state)
@@ -342,12 +343,10 @@ def run_filter(path: Path2D, turns: np.ndarray, steps: np.ndarray, fix_t: np.nda
     smoothed, smoothed_P = f.smooth(marks)
     smoothed, smoothed_P = smoothed[:, :, :2], smoothed_P[:, :, :2, :2]
     last = range(len(lagged), len(marks))  # the last window's keyframes: final with the whole drive
-    lagged_xy = None if lag is None else np.stack([lagged[k] for k in range(len(lagged))]
-                                                  + [smoothed[:, k] for k in last], 1)
+    lagged_xy = None if lag is None else np.stack(lagged + [smoothed[:, k] for k in last], 1)
     if not covariances:
         return Estimates(np.stack(filtered, 1), lagged_xy, smoothed)
-    lagged_cov = None if lag is None else np.stack([lagged_P[k] for k in range(len(lagged))]
-                                                   + [smoothed_P[:, k] for k in last], 1)
+    lagged_cov = None if lag is None else np.stack(lagged_P + [smoothed_P[:, k] for k in last], 1)
     return Estimates(np.stack(filtered, 1), lagged_xy, smoothed, np.stack(filtered_P, 1), lagged_cov, smoothed_P)
 
 

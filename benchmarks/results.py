@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .limit import TAIL
+from .limit import KINDS, TAIL
 from .reproduce import PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE3, PAPER_TABLE4, REFERENCE
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -233,9 +233,8 @@ def run_cost(reference: Path = REFERENCE) -> tuple[pd.DataFrame, dict]:
     return table, seconds
 
 
-def readme_cost(reference: Path = REFERENCE) -> str:
-    """The README's sentence on the full study's wall time, from ``run_cost``."""
-    _, seconds = run_cost(reference)
+def cost_sentences(seconds: dict) -> str:
+    """What the full study costs in wall time, from ``run_cost``'s seconds per method."""
     hours = sum(seconds.values()) / FULL_STUDY_JOBS / 3600
     slow = sorted(seconds, key=seconds.get, reverse=True)
     isam2 = [m for m in seconds if m.startswith("isam2")]
@@ -245,8 +244,13 @@ def readme_cost(reference: Path = REFERENCE) -> str:
             f"on {FULL_STUDY_JOBS} cores (`--jobs {FULL_STUDY_JOBS}`; the iSAM2 baselines' share, from the short "
             f"drives, is a lower bound: iSAM2 slows as its map grows). Its costliest runs are "
             f"{', '.join(slow[:3])}. Without the {len(isam2)} iSAM2 baselines it needs about "
-            f"{without(isam2):.1f} h, without the markov fusions too {without(isam2 + markov):.1f} h "
-            f"([docs/results.md](docs/results.md): each method's run time per keyframe and drive).")
+            f"{without(isam2):.1f} h, without the markov fusions too {without(isam2 + markov):.1f} h")
+
+
+def readme_cost(reference: Path = REFERENCE) -> str:
+    """The README's sentences on the full study's wall time."""
+    return (cost_sentences(run_cost(reference)[1])
+            + " ([docs/results.md](docs/results.md): each method's run time per keyframe and drive).")
 
 
 # --- the page --------------------------------------------------------------------------------------
@@ -266,12 +270,12 @@ def results_page(reference: Path = REFERENCE) -> str:
         parts += faults(reference / "full" / "faults.csv")
     parts += ["## Studies", ""]
     if all((reference / name / "study.csv").exists() for name in (LIMIT, LIMIT_LONG)):
-        table, _ = run_cost(reference)
+        table, seconds = run_cost(reference)
         parts += ["### What the full study costs", "",
                   "Seconds of run time per keyframe, per method and drive, in the two limit references (the runs' "
                   "`wall_s` over their keyframes; one core per run), and the full default study's hours of runs "
                   "estimated from them (`benchmarks.results.run_cost`: where a method did not run on a drive, its "
-                  "rate times the drive's factor). " + readme_cost(reference).split(". Its")[0] + ".", "",
+                  "rate times the drive's factor). " + cost_sentences(seconds) + ".", "",
                   markdown(table), ""]
     for name, title, command in STUDIES:
         if (reference / name / "summary.csv").exists():
@@ -317,13 +321,13 @@ def readme_standing(reference: Path = REFERENCE) -> str:
     off at some keyframe, ``benchmarks.study.DIVERGED_M``) of the
     paper's IBA, the markov fusions and the markov baselines, from the two limit references (a blank:
     not run on that drive)."""
+    from .study import load_study_config
+
     limit = pd.read_csv(reference / LIMIT / "limit.csv").set_index("drive")
     summary = pd.concat([pd.read_csv(reference / name / "summary.csv") for name in (LIMIT, LIMIT_LONG)])
     summary = summary[summary.k == 40].drop_duplicates(["drive", "method"]).set_index(["drive", "method"])
-    kinds = [kind for kind in ("smoother", "lag", "filter") if f"{kind}_limit" in limit]
+    kinds = [kind for kind in KINDS if f"{kind}_limit" in limit]
     rows = []
-    from .study import load_study_config
-
     order = list(load_study_config(None, False, None, None, None, None).drives)  # the default study's
     for drive in sorted(limit.index, key=lambda d: order.index(d) if d in order else len(order)):
         row = {"drive": drive, **{f"{kind} limit": f"{limit.at[drive, f'{kind}_limit']:.3f}" for kind in kinds}}

@@ -10,6 +10,7 @@ import pandas as pd
 
 from fusion import InputError
 
+from .limit import KINDS
 from .runner import FUSION_METHODS, RunSpec, atomic_write, method
 from .study import run_seconds
 
@@ -113,7 +114,7 @@ def limits_section(out: Path, summary: pd.DataFrame) -> list[str]:
         return []
     limit = pd.read_csv(path, dtype={"broken_worlds": str}).set_index("drive")
     lag = int(limit.lag_keyframes.iloc[0]) if "lag_keyframes" in limit else None  # (a limit.csv of before the lag)
-    kinds = [kind for kind in ("smoother", "lag", "filter") if f"{kind}_limit" in limit]
+    kinds = [kind for kind in KINDS if f"{kind}_limit" in limit]
     parts = ["## The limits of this camera and this GPS", "",
              "`python -m benchmarks.limit --study DIR`: the SfM's error model (random walks per sqrt(m) of its "
              "heading and scale, a white position term) fitted to the SfM-alone runs' shape residuals (but those of "
@@ -138,9 +139,8 @@ def limits_section(out: Path, summary: pd.DataFrame) -> list[str]:
         rows[f"{kind}_limit"] = rows.drive.map(limit[f"{kind}_limit"])
     rows["kind"] = [limit_kind(label, k) for label, k in zip(rows.method, rows.k)]
     # a window of another k than the limit's lag: measured against the smoother limit, the lowest
-    rows.loc[(rows["kind"] == "lag") & ((rows.k - 1 != lag) | ("lag_limit" not in rows)), "kind"] = "smoother"
-    rows["its_limit"] = [row[f"{kind}_limit"] if kind in kinds else np.nan for kind, (_, row) in
-                         zip(rows["kind"], rows.iterrows())]
+    rows.loc[(rows["kind"] == "lag") & (rows.k - 1 != lag), "kind"] = "smoother"  # (lag None: no lag limit)
+    rows["its_limit"] = [rows.at[i, f"{kind}_limit"] if kind in kinds else np.nan for i, kind in rows["kind"].items()]
     of_median = "ci_high_median_ratio" in rows  # the median's CI (studies since), else the mean's
     low, high = ("ci_low_median_ratio", "ci_high_median_ratio") if of_median else ("ci_low_ratio", "ci_high_ratio")
     rows["below its limit"] = np.where(rows[high] < rows.its_limit, "yes: the model is wrong here", "")
